@@ -1,0 +1,1 @@
+"""Data: the bundled real nuScenes frame (``sample``); nuScenes datasets come later."""

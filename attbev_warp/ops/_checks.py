@@ -1,0 +1,99 @@
+"""Input validation at the op boundary: clear ``TypeError``/``ValueError`` naming the argument."""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple, Sequence
+
+import numpy as np
+import torch
+
+FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+
+# Packed voxel keys are int64 and must stay clear of the sign bit (negative = dropped).
+MAX_PACKED_KEYS = 1 << 62
+
+
+def tensor(name: str, t, ndim: int | None = None, dtypes=None, device: torch.device | None = None) -> None:
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if ndim is not None and t.dim() != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(t.shape)}")
+    if dtypes is not None and t.dtype not in dtypes:
+        names = ", ".join(str(d).replace("torch.", "") for d in dtypes)
+        raise TypeError(f"{name} must have dtype in ({names}), got {str(t.dtype).replace('torch.', '')}")
+    if device is not None and t.device != device:
+        raise ValueError(f"{name} is on {t.device} but must be on {device} (the device of the other inputs)")
+
+
+def points(name: str, t) -> None:
+    """[N, C >= 3] floating point cloud."""
+    tensor(name, t, ndim=2, dtypes=FLOAT_DTYPES)
+    if t.shape[1] < 3:
+        raise ValueError(f"{name} must be [N, C] with C >= 3 (x, y, z first), got shape {tuple(t.shape)}")
+
+
+class Grid(NamedTuple):
+    """Voxel grid of a point-cloud range: origin, voxel size and cell counts, all in (x, y, z)."""
+
+    lo: tuple[float, float, float]
+    size: tuple[float, float, float]
+    shape: tuple[int, int, int]
+
+    @property
+    def num_cells(self) -> int:
+        return self.shape[0] * self.shape[1] * self.shape[2]
+
+
+def grid(voxel_size: Sequence[float], point_cloud_range: Sequence[float]) -> Grid:
+    """Validate the geometry; grid = round((max - min) / size) computed in float32, as mmcv does."""
+    return _grid(_floats("voxel_size", voxel_size, 3), _floats("point_cloud_range", point_cloud_range, 6))
+
+
+@functools.lru_cache(maxsize=64)  # a detector asks for the same few geometries on every call
+def _grid(vs: tuple[float, ...], pcr: tuple[float, ...]) -> Grid:
+    if any(not (v > 0.0) or not math.isfinite(v) for v in vs):
+        raise ValueError(f"voxel_size must be 3 positive finite numbers (x, y, z), got {list(vs)}")
+    if any(not math.isfinite(v) for v in pcr):
+        raise ValueError(f"point_cloud_range must be finite, got {list(pcr)}")
+    lo, hi = np.float32(pcr[:3]), np.float32(pcr[3:])
+    if np.any(lo >= hi):
+        raise ValueError(
+            f"point_cloud_range must be [x_min, y_min, z_min, x_max, y_max, z_max] with min < max, got {list(pcr)}"
+        )
+    shape = np.round((hi - lo) / np.float32(vs)).astype(np.int64)
+    if np.any(shape < 1):
+        raise ValueError(f"voxel_size {list(vs)} is larger than the point_cloud_range extent {list(hi - lo)}")
+    if np.any(shape >= 2**31):
+        raise ValueError(f"grid {shape.tolist()} has more than 2**31 - 1 cells along an axis")
+    return Grid(tuple(float(v) for v in lo), tuple(float(v) for v in np.float32(vs)), tuple(int(s) for s in shape))
+
+
+def packable(g: Grid, batch_size: int) -> None:
+    if batch_size * g.num_cells >= MAX_PACKED_KEYS:
+        raise ValueError(
+            f"cannot pack voxel keys: batch_size {batch_size} x grid {list(g.shape)} = "
+            f"{batch_size * g.num_cells} cells exceeds 2**62; use a coarser voxel_size or a smaller range"
+        )
+
+
+def _floats(name: str, seq, n: int) -> tuple[float, ...]:
+    if isinstance(seq, torch.Tensor):
+        seq = seq.tolist()
+    try:
+        vals = tuple(float(v) for v in seq)
+    except TypeError:
+        raise TypeError(f"{name} must be a sequence of {n} numbers, got {type(seq).__name__}") from None
+    if len(vals) != n:
+        raise ValueError(f"{name} must have {n} numbers, got {len(vals)}")
+    return vals
+
+
+def positive_int(name: str, v, allow_zero: bool = False) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+        raise TypeError(f"{name} must be an int, got {type(v).__name__}")
+    if v < 0 or (v == 0 and not allow_zero):
+        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'}, got {v}")
+    return int(v)

@@ -1,0 +1,8 @@
+"""Benchmarks (installed as ``attbev_warp.bench``): each op family adds a module with ``cases(device)``.
+
+Run them all with ``attbev bench ops [--device cuda]``; results are kept in bench/RESULTS.md.
+"""
+
+from attbev_warp.bench import voxel
+
+FAMILIES = {"voxel": voxel.cases}

@@ -1,0 +1,124 @@
+"""The shared benchmark harness: every op family contributes ``Case``s; one table, one JSON.
+
+Per case and device it measures, after warm-up (the first calls compile Warp modules):
+
+* ``wall``: per-call wall time including all host work (Python, launches, the
+  op's own host syncs), synchronised after each call; median of ``iters`` calls.
+* ``gpu`` (CUDA only): CUDA events recorded on the current stream around each
+  call; median of ``iters`` calls. For ops that sync mid-way this includes the GPU
+  idling while the host launches, so it is bounded below by launch overhead.
+* ``kernels`` (CUDA only): the device time of every kernel and memcpy/memset the
+  call issued (torch.profiler / CUPTI), summed per call, mean of ``iters`` calls:
+  what the GPU itself spends, with no host gaps.
+
+The ratio is reference / ours: above 1 means ours is faster.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import torch
+
+
+@dataclass
+class Case:
+    """One benchmark: ``ours`` and ``reference`` are zero-argument callables doing the same work."""
+
+    op: str
+    size: str
+    ours: Callable[[], Any]
+    reference: Callable[[], Any] | None
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_wall(fn: Callable[[], Any], device: torch.device, iters: int) -> float:
+    samples = []
+    for _ in range(iters):
+        _sync(device)
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        samples.append((time.perf_counter() - t0) * 1e6)
+    return statistics.median(samples)
+
+
+def time_events(fn: Callable[[], Any], iters: int) -> float:
+    samples = []
+    for _ in range(iters):
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        fn()
+        end.record()
+        end.synchronize()
+        samples.append(start.elapsed_time(end) * 1e3)
+    return statistics.median(samples)
+
+
+def time_kernels(fn: Callable[[], Any], device: torch.device, iters: int) -> float:
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        for _ in range(iters):
+            fn()
+        _sync(device)
+    total = sum(e.time_range.elapsed_us() for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA)
+    return total / iters
+
+
+def measure(fn: Callable[[], Any], device: torch.device, iters: int, warmup: int) -> dict[str, float]:
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    out = {"wall": time_wall(fn, device, iters)}
+    if device.type == "cuda":
+        out["gpu"] = time_events(fn, iters)
+        out["kernels"] = time_kernels(fn, device, iters)
+    return out
+
+
+def run(cases: list[Case], device: torch.device, iters: int, warmup: int = 3) -> list[dict]:
+    """Time every case; one row per (case, metric)."""
+    rows = []
+    for case in cases:
+        ours = measure(case.ours, device, iters, warmup)
+        ref = measure(case.reference, device, iters, warmup) if case.reference else {}
+        for metric, us in ours.items():
+            r = ref.get(metric)
+            rows.append(
+                {
+                    "op": case.op,
+                    "size": case.size,
+                    "device": str(device),
+                    "metric": metric,
+                    "ours_us": round(us, 1),
+                    "reference_us": None if r is None else round(r, 1),
+                    "ratio": None if r is None else round(r / us, 2),
+                }
+            )
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    head = f"{'op':<28} {'size':<26} {'device':<7} {'metric':<8} {'ours us':>11} {'reference us':>13} {'ratio':>7}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        ref = "-" if r["reference_us"] is None else f"{r['reference_us']:.1f}"
+        ratio = "-" if r["ratio"] is None else f"{r['ratio']:.2f}"
+        lines.append(
+            f"{r['op']:<28} {r['size']:<26} {r['device']:<7} {r['metric']:<8} {r['ours_us']:>11.1f} {ref:>13} {ratio:>7}"
+        )
+    return "\n".join(lines)
+
+
+def write_json(rows: list[dict], path: str, meta: dict) -> None:
+    with open(path, "w") as f:
+        json.dump({"meta": meta, "rows": rows}, f, indent=1)

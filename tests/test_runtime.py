@@ -1,0 +1,87 @@
+"""Process-level behaviour: Warp debug mode, CUDA streams, the CLI."""
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+from attbev_warp import cli, ops
+from attbev_warp.testing import random_cloud
+from conftest import requires_cuda
+
+DEBUG_SCRIPT = textwrap.dedent(
+    """
+    import math, sys, torch, warp as wp
+    wp.config.mode = "debug"  # bounds-checked kernels: an out-of-bounds access aborts the process
+    from attbev_warp import ops
+    from attbev_warp.testing import random_cloud
+    device = sys.argv[1]
+    pts = random_cloud(3000, seed=9, device=device)
+    pts[::7, 0] = math.nan
+    pts[::11, 1] = math.inf
+    vs, pcr = [1.0, 1.0, 0.5], [-40.0, -40.0, -5.0, 40.0, 40.0, 3.0]
+    b = torch.randint(0, 3, (3000,), device=device)
+    v = ops.voxelize(pts, vs, pcr, b)
+    want = ops.voxelize_reference(pts, vs, pcr, b)
+    assert all(torch.equal(x, y) for x, y in zip(v, want))
+    f = pts.clone().requires_grad_(True)
+    ops.dynamic_scatter(f, v.point2voxel, v.coords.shape[0], "max").sum().backward()
+    h = ops.hard_voxelize(pts, vs, pcr, 4, 500)
+    assert all(torch.equal(x, y) for x, y in zip(h, ops.hard_voxelize_reference(pts, vs, pcr, 4, 500)))
+    assert ops.unique_keys(torch.tensor([3, -1, 3], device=device)).keys.tolist() == [3]
+    print("debug-ok")
+    """
+)
+
+
+def test_debug_mode_kernels_stay_in_bounds(device):
+    """Every voxel kernel under Warp's debug mode (bounds checks), in a subprocess: an OOB access kills it."""
+    proc = subprocess.run([sys.executable, "-c", DEBUG_SCRIPT, str(device)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    assert "debug-ok" in proc.stdout
+
+
+@requires_cuda
+def test_runs_on_torch_current_stream():
+    """Work queued on a side stream must be ordered with the op (no missing dependency)."""
+    side = torch.cuda.Stream()
+    pts = random_cloud(200000, seed=3, device="cuda")
+    vs, pcr = [0.2, 0.2, 0.2], [-40.0, -40.0, -5.0, 40.0, 40.0, 3.0]
+    want = ops.voxelize_reference(pts, vs, pcr)
+    with torch.cuda.stream(side):
+        shifted = pts * 1.0  # produced on the side stream, consumed at once by the op
+        torch.cuda._sleep(5_000_000)
+        shifted = shifted + 0.0
+        v = ops.voxelize(shifted, vs, pcr)
+        out = ops.dynamic_scatter(shifted, v.point2voxel, v.coords.shape[0], "mean")
+    side.synchronize()
+    assert all(torch.equal(a, b) for a, b in zip(v, want))
+    torch.testing.assert_close(out, ops.dynamic_scatter_reference(pts, want.point2voxel, want.coords.shape[0], "mean"))
+
+
+@requires_cuda
+def test_unordered_voxels_are_a_valid_partition_under_contention():
+    """Many points per voxel hammer the CAS path: still one voxel per key, every point counted."""
+    pts = random_cloud(500000, seed=1, extent=4.0, device="cuda")
+    v = ops.voxelize(pts, [1.0, 1.0, 1.0], [-4.0, -4.0, -6.0, 4.0, 4.0, 4.0], ordered=False)
+    assert torch.unique(v.coords, dim=0).shape[0] == v.coords.shape[0]
+    assert int(v.num_points.sum()) == int((v.point2voxel >= 0).sum()) == 500000
+    assert torch.equal(torch.bincount(v.point2voxel, minlength=v.coords.shape[0]).int(), v.num_points)
+
+
+def test_cli_bench_ops_writes_table_and_json(tmp_path, capsys):
+    path = tmp_path / "bench.json"
+    assert cli.main(["bench", "ops", "--family", "voxel", "--iters", "1", "--json", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "voxelize+dynamic_mean" in out and "hard_voxelize 10p/160k" in out and "ratio" in out
+    rows = json.loads(path.read_text())["rows"]
+    assert {r["op"] for r in rows} >= {"voxelize", "dynamic_scatter mean", "hard_voxelize 10p/160k"}
+    assert all(r["ours_us"] > 0 for r in rows)
+
+
+def test_cli_rejects_unknown_family(capsys):
+    assert cli.main(["bench", "ops", "--family", "nope"]) == 2
+    assert "unknown family" in capsys.readouterr().err

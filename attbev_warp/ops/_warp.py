@@ -44,6 +44,7 @@ def stream_scope(t: torch.Tensor):
     """
     if not t.is_cuda:
         return contextlib.nullcontext()
+    init()
     return wp.ScopedStream(wp.stream_from_torch(t.device), sync_enter=False)
 
 

@@ -5,7 +5,7 @@
 # Warp kernels for the LiDAR voxel ops (no torch here; the torch ops live in
 # attbev_warp.ops.voxelize and attbev_warp.ops.scatter):
 #   * an open-addressing hash of packed int64 voxel keys (atomic CAS, linear
-#     probing) that numbers the distinct keys as it inserts them,
+#     probing) that numbers the distinct keys in order of first appearance,
 #   * numbering/decoding of the distinct voxels and the point -> voxel map,
 #   * segment reductions (sum / mean / max) over points sorted by voxel,
 #     with explicit backward kernels,
@@ -67,18 +67,11 @@ def cell_of_key(cell_key: wp.int64, grid: wp.vec3i) -> wp.vec3i:
 
 
 @wp.func
-def hash_insert(
-    key: wp.int64,
-    table: wp.array[wp.int64],
-    counter: wp.array[wp.int64],
-    unique_keys: wp.array[wp.int64],
-    unique_slots: wp.array[wp.int32],
-) -> int:
-    """Insert key (>= 0) and return its slot; the first inserter of a key numbers it.
+def hash_insert(key: wp.int64, table: wp.array[wp.int64]) -> int:
+    """Insert key (>= 0) with linear probing; return its slot.
 
-    counter[0] counts distinct keys, counter[1] keeps the largest one (for the
-    radix sort's bit range). The table is a power of two at least twice the
-    number of keys, so a free slot always exists and probing terminates.
+    The table is a power of two at least twice the number of keys, so a free
+    slot always exists and probing terminates.
     """
     mask = table.shape[0] - 1
     slot = int(splitmix64(key) & wp.uint64(mask))
@@ -86,17 +79,25 @@ def hash_insert(
     while found < 0:
         # Use CAS's return value, never a re-read: there is no volatile on GPU.
         old = wp.atomic_cas(table, slot, EMPTY, key)
-        if old == EMPTY:
-            rank = int(wp.atomic_add(counter, 0, wp.int64(1)))
-            wp.atomic_max(counter, 1, key)
-            unique_keys[rank] = key
-            unique_slots[rank] = wp.int32(slot)
-            found = slot
-        elif old == key:
+        if old == EMPTY or old == key:
             found = slot
         else:
             slot = (slot + 1) & mask
     return found
+
+
+@wp.func
+def claim_slot(item: int, key: wp.int64, table: wp.array[wp.int64], slot_first: wp.array[wp.int32]) -> int:
+    """Insert key and record the lowest item index that holds it (the key's first appearance).
+
+    The distinct keys are numbered later from these first items by a scan, not by
+    a global atomic counter: one counter hit by every new key serialises on a
+    single address (it cost 150 us for 150k voxels on an H100), while these
+    atomic_min calls spread over the table.
+    """
+    slot = hash_insert(key, table)
+    wp.atomic_min(slot_first, slot, wp.int32(item))
+    return slot
 
 
 @wp.kernel
@@ -109,9 +110,7 @@ def hash_points(
     cells_per_batch: wp.int64,
     # outputs
     table: wp.array[wp.int64],
-    counter: wp.array[wp.int64],
-    unique_keys: wp.array[wp.int64],
-    unique_slots: wp.array[wp.int32],
+    slot_first: wp.array[wp.int32],
     point_slot: wp.array[wp.int32],
 ):
     """Hash each point's packed key b * cells_per_batch + cell; slot -1 marks a dropped point.
@@ -125,7 +124,7 @@ def hash_points(
         return
     if batch.shape[0] > 0:
         key = key + wp.int64(batch[tid]) * cells_per_batch
-    point_slot[tid] = wp.int32(hash_insert(key, table, counter, unique_keys, unique_slots))
+    point_slot[tid] = wp.int32(claim_slot(tid, key, table, slot_first))
 
 
 @wp.kernel
@@ -133,18 +132,51 @@ def hash_keys(
     keys: wp.array[wp.int64],
     # outputs
     table: wp.array[wp.int64],
-    counter: wp.array[wp.int64],
-    unique_keys: wp.array[wp.int64],
-    unique_slots: wp.array[wp.int32],
-    key_slot: wp.array[wp.int32],
+    slot_first: wp.array[wp.int32],
+    item_slot: wp.array[wp.int32],
 ):
     """Hash caller-given keys; a negative key is dropped (slot -1)."""
     tid = wp.tid()
     key = keys[tid]
     if key < wp.int64(0):
-        key_slot[tid] = -1
+        item_slot[tid] = -1
         return
-    key_slot[tid] = wp.int32(hash_insert(key, table, counter, unique_keys, unique_slots))
+    item_slot[tid] = wp.int32(claim_slot(tid, key, table, slot_first))
+
+
+@wp.kernel
+def mark_first_items(
+    item_slot: wp.array[wp.int32],
+    slot_first: wp.array[wp.int32],
+    # outputs
+    first_flag: wp.array[wp.int32],
+):
+    tid = wp.tid()
+    slot = item_slot[tid]
+    flag = 0
+    if slot >= 0:
+        if slot_first[slot] == tid:
+            flag = 1
+    first_flag[tid] = flag
+
+
+@wp.kernel
+def compact_first_items(
+    item_slot: wp.array[wp.int32],
+    first_flag: wp.array[wp.int32],
+    first_rank: wp.array[wp.int32],
+    table: wp.array[wp.int64],
+    # outputs
+    unique_keys: wp.array[Any],
+    unique_slots: wp.array[wp.int32],
+):
+    """Key number r (inclusive scan of first_flag, minus one) = r-th key by first appearance."""
+    tid = wp.tid()
+    if first_flag[tid] == 1:
+        rank = first_rank[tid] - 1
+        slot = item_slot[tid]
+        unique_keys[rank] = unique_keys.dtype(table[slot])
+        unique_slots[rank] = slot
 
 
 @wp.kernel
@@ -159,7 +191,7 @@ def number_slots(
 
 @wp.kernel
 def number_voxels(
-    unique_keys: wp.array[wp.int64],
+    unique_keys: wp.array[Any],
     unique_slots: wp.array[wp.int32],
     grid: wp.vec3i,
     cells_per_batch: wp.int64,
@@ -170,7 +202,7 @@ def number_voxels(
     """Voxel tid gets its hash slot's rank and its (b, x, y, z) coordinates."""
     tid = wp.tid()
     slot_rank[unique_slots[tid]] = tid
-    key = unique_keys[tid]
+    key = wp.int64(unique_keys[tid])
     b = key / cells_per_batch
     cell = cell_of_key(key - b * cells_per_batch, grid)
     coords[tid, 0] = int(b)
@@ -402,6 +434,10 @@ def fill_hard_voxels(
 
 
 # Typed instances of the generic kernels, created before any launch (one module build).
+# Distinct keys are sorted as int32 when they fit (half the radix-sort traffic), else int64.
+KEY_TYPES = (wp.int32, wp.int64)
+COMPACT_FIRST_ITEMS = {t: wp.overload(compact_first_items, {"unique_keys": wp.array[t]}) for t in KEY_TYPES}
+NUMBER_VOXELS = {t: wp.overload(number_voxels, {"unique_keys": wp.array[t]}) for t in KEY_TYPES}
 FLOAT_TYPES = (wp.float32, wp.float64)
 SEGMENT_REDUCE = {
     t: wp.overload(segment_reduce, {"features": wp.array2d[t], "out": wp.array2d[t]}) for t in FLOAT_TYPES

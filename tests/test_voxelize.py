@@ -19,7 +19,12 @@ def assert_voxels_equal(got, want):
 
 
 def assert_same_partition(got, want):
-    """Unordered result: the same voxels and the same point grouping, in any voxel order."""
+    """Unordered result: the same voxels and the same point grouping, voxels numbered by first point."""
+    first = torch.full((got.coords.shape[0],), got.point2voxel.shape[0], dtype=torch.int64, device=got.coords.device)
+    kept = got.point2voxel >= 0
+    idx = torch.arange(len(kept), device=kept.device)[kept]
+    first = first.scatter_reduce(0, got.point2voxel[kept], idx, "amin")
+    assert bool((first[1:] > first[:-1]).all()), "voxels are not in order of first appearance"
     order = torch.argsort(got.coords[:, 0].long() * 2**40 + got.coords[:, 1].long() * 2**26
                           + got.coords[:, 2].long() * 2**12 + got.coords[:, 3].long())
     rank = torch.empty_like(order)
@@ -50,8 +55,8 @@ def test_real_frame(device):
     assert (got.coords[:, 1:].max(0).values < torch.tensor([1440, 1440, 40], device=device)).all()
 
 
-def test_unordered_is_first_appearance_on_cpu():
-    pts = torch.tensor([[5.5, 0, 0], [1.5, 0, 0], [5.6, 0, 0], [3.5, 0, 0]])
+def test_unordered_is_first_appearance(device):
+    pts = torch.tensor([[5.5, 0, 0], [1.5, 0, 0], [5.6, 0, 0], [3.5, 0, 0]], device=device)
     got = ops.voxelize(pts, [1, 1, 1], [0, -1, -1, 10, 1, 1], ordered=False)
     assert got.coords[:, 1].tolist() == [5, 1, 3]
     assert got.point2voxel.tolist() == [0, 1, 0, 2]
@@ -161,6 +166,5 @@ def test_opcheck(device):
     pts = random_cloud(300, device=device)
     b = torch.randint(0, 2, (300,), device=device)
     torch.library.opcheck(torch.ops.attbev.voxelize, (pts, b, list(VS), list(PCR), True))
-    if device.type == "cpu":  # unordered voxels vary run to run on CUDA, so eager and traced outputs differ
-        torch.library.opcheck(torch.ops.attbev.voxelize, (pts, None, list(VS), list(PCR), False))
+    torch.library.opcheck(torch.ops.attbev.voxelize, (pts, None, list(VS), list(PCR), False))
     torch.library.opcheck(torch.ops.attbev.unique_keys, (torch.randint(-1, 9, (50,), device=device), True))

@@ -71,32 +71,61 @@ def _xyz_float32(points: Tensor) -> Tensor:
     return xyz if xyz.dtype == torch.float32 else xyz.float()
 
 
-class _HashBuffers(NamedTuple):
+class _Hash(NamedTuple):
+    """Open-addressing table of int64 keys (-1 = free; load <= 0.5, so a free slot always
+    exists), the first item of each slot, and each item's slot (-1 = dropped)."""
+
     table: Tensor
-    counter: Tensor
-    unique_keys: Tensor
-    unique_slots: Tensor
+    slot_first: Tensor
     item_slot: Tensor
 
 
-def _hash_buffers(n: int, device: torch.device) -> _HashBuffers:
-    # Load factor <= 0.5: probing stays short and a free slot always exists.
-    # unique_* hold 2n entries because the radix sort uses the upper half as scratch.
-    return _HashBuffers(
-        table=torch.full((_next_pow2(2 * n),), -1, dtype=torch.int64, device=device),
-        counter=torch.zeros(2, dtype=torch.int64, device=device),
-        unique_keys=torch.empty(2 * n, dtype=torch.int64, device=device),
-        unique_slots=torch.empty(2 * n, dtype=torch.int32, device=device),
+def _hash_buffers(n: int, device: torch.device) -> _Hash:
+    capacity = _next_pow2(2 * n)
+    return _Hash(
+        table=torch.full((capacity,), -1, dtype=torch.int64, device=device),
+        slot_first=torch.full((capacity,), n, dtype=torch.int32, device=device),  # n: past every item index
         item_slot=torch.empty(n, dtype=torch.int32, device=device),
     )
 
 
-def _rank_items(buf: _HashBuffers, slot_rank: Tensor, m: int, like: Tensor) -> tuple[Tensor, Tensor]:
+def _distinct_keys(h: _Hash, key_bound: int | None, like: Tensor) -> tuple[Tensor, Tensor, int, int]:
+    """Number the hashed keys by first appearance.
+
+    Returns (keys [2M], slots [2M] int32, M, end_bit): the first M entries are the
+    distinct keys and their slots (the upper half is radix-sort scratch). Keys are
+    int32 when they fit below 2**31, else int64. ``key_bound`` is an exclusive upper
+    bound of the keys; None reads the largest key in the same host sync as M.
+    """
+    n, dev = h.item_slot.shape[0], like.device
+    first_flag = torch.empty(n, dtype=torch.int32, device=dev)
+    first_rank = torch.empty(n, dtype=torch.int32, device=dev)
+    _warp.launch(K.mark_first_items, n, [h.item_slot, h.slot_first], [first_flag], like)
+    _warp.scan(first_flag, first_rank, inclusive=True)
+    if key_bound is None:
+        m, max_key = torch.stack([first_rank[n - 1].long(), h.table.max()]).tolist()
+        key_bound = max_key + 1
+    else:
+        m = int(first_rank[n - 1])  # the op's one host sync: M sizes the outputs
+    key_dtype = torch.int32 if key_bound <= 2**31 else torch.int64
+    keys = torch.empty(2 * m, dtype=key_dtype, device=dev)
+    slots = torch.empty(2 * m, dtype=torch.int32, device=dev)
+    _warp.launch(
+        K.COMPACT_FIRST_ITEMS[_warp.wp_dtype(key_dtype)],
+        n,
+        [h.item_slot, first_flag, first_rank, h.table],
+        [keys, slots],
+        like,
+    )
+    return keys, slots, m, max(key_bound - 1, 1).bit_length()
+
+
+def _rank_items(h: _Hash, slot_rank: Tensor, m: int, like: Tensor) -> tuple[Tensor, Tensor]:
     """Per-item rank of its key (-1 if dropped) and the item count of each rank."""
-    n = buf.item_slot.shape[0]
+    n = h.item_slot.shape[0]
     rank = torch.empty(n, dtype=torch.int64, device=like.device)
     counts = torch.zeros(m, dtype=torch.int32, device=like.device)
-    _warp.launch(K.gather_ranks, n, [buf.item_slot, slot_rank], [rank, counts], like)
+    _warp.launch(K.gather_ranks, n, [h.item_slot, slot_rank], [rank, counts], like)
     return rank, counts
 
 
@@ -120,10 +149,9 @@ def voxelize(
         point_cloud_range: (x_min, y_min, z_min, x_max, y_max, z_max), min < max.
         batch_index: optional [N] integer tensor, sample of each point (>= 0);
             None puts every point in sample 0.
-        ordered: True (default) sorts the voxels by (b, x, y, z), deterministic on
-            every device. False returns the hash table's insertion order, which
-            skips a sort; it is input order of first appearance on CPU and
-            arbitrary (run-to-run varying) on CUDA.
+        ordered: True (default) sorts the voxels by (b, x, y, z). False skips that
+            sort and numbers the voxels in order of their first point in the input.
+            Both are deterministic on every device.
 
     Returns:
         :class:`Voxels` ``(coords int32 [M, 4] as (b, x, y, z), point2voxel int64 [N]
@@ -168,24 +196,28 @@ def _voxelize_op(
             torch.empty(0, dtype=torch.int64, device=dev),
             torch.empty(0, dtype=torch.int32, device=dev),
         )
-    buf = _hash_buffers(n, dev)
+    h = _hash_buffers(n, dev)
     with _warp.stream_scope(points):
         _warp.launch(
             K.hash_points,
             n,
             [_xyz_float32(points), batch, wp.vec3(g.lo), wp.vec3(g.size), wp.vec3i(g.shape), g.num_cells],
-            list(buf),
+            list(h),
             points,
         )
-        m = int(buf.counter[0])  # the op's one host sync: M sizes the outputs
+        keys, slots, m, end_bit = _distinct_keys(h, batch_size * g.num_cells, points)
         if ordered:
-            _warp.radix_sort_pairs(buf.unique_keys, buf.unique_slots, m, (batch_size * g.num_cells - 1).bit_length())
-        slot_rank = torch.empty_like(buf.table, dtype=torch.int32)
+            _warp.radix_sort_pairs(keys, slots, m, end_bit)
+        slot_rank = torch.empty_like(h.slot_first)
         coords = torch.empty((m, 4), dtype=torch.int32, device=dev)
         _warp.launch(
-            K.number_voxels, m, [buf.unique_keys, buf.unique_slots, wp.vec3i(g.shape), g.num_cells], [slot_rank, coords], points
+            K.NUMBER_VOXELS[_warp.wp_dtype(keys.dtype)],
+            m,
+            [keys, slots, wp.vec3i(g.shape), g.num_cells],
+            [slot_rank, coords],
+            points,
         )
-        point2voxel, num_points = _rank_items(buf, slot_rank, m, points)
+        point2voxel, num_points = _rank_items(h, slot_rank, m, points)
     return coords, point2voxel, num_points
 
 
@@ -236,8 +268,8 @@ def unique_keys(keys: Tensor, *, ordered: bool = True) -> UniqueKeys:
 
     Args:
         keys: int64 [N]; a negative key marks an item to drop.
-        ordered: True sorts the distinct keys ascending; False keeps the hash
-            insertion order (input order on CPU, arbitrary on CUDA).
+        ordered: True sorts the distinct keys ascending; False numbers them in
+            order of first appearance. Both are deterministic on every device.
 
     Returns:
         :class:`UniqueKeys` ``(keys int64 [M], inverse int64 [N] with -1 for dropped
@@ -252,16 +284,16 @@ def _unique_keys_op(keys: Tensor, ordered: bool) -> Tuple[Tensor, Tensor, Tensor
     n, dev = keys.shape[0], keys.device
     if n == 0:
         return keys.new_empty(0), keys.new_empty(0), keys.new_empty(0, dtype=torch.int32)
-    buf = _hash_buffers(n, dev)
+    h = _hash_buffers(n, dev)
     with _warp.stream_scope(keys):
-        _warp.launch(K.hash_keys, n, [keys], list(buf), keys)
-        m, max_key = buf.counter.tolist()  # one host sync for the count and the sort's bit range
+        _warp.launch(K.hash_keys, n, [keys], list(h), keys)
+        uniq, slots, m, end_bit = _distinct_keys(h, None, keys)
         if ordered:
-            _warp.radix_sort_pairs(buf.unique_keys, buf.unique_slots, m, int(max_key).bit_length())
-        slot_rank = torch.empty_like(buf.table, dtype=torch.int32)
-        _warp.launch(K.number_slots, m, [buf.unique_slots], [slot_rank], keys)
-        inverse, counts = _rank_items(buf, slot_rank, m, keys)
-    return buf.unique_keys[:m].clone(), inverse, counts
+            _warp.radix_sort_pairs(uniq, slots, m, end_bit)
+        slot_rank = torch.empty_like(h.slot_first)
+        _warp.launch(K.number_slots, m, [slots], [slot_rank], keys)
+        inverse, counts = _rank_items(h, slot_rank, m, keys)
+    return uniq[:m].to(torch.int64, copy=True), inverse, counts
 
 
 @_unique_keys_op.register_fake

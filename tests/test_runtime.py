@@ -85,3 +85,18 @@ def test_cli_bench_ops_writes_table_and_json(tmp_path, capsys):
 def test_cli_rejects_unknown_family(capsys):
     assert cli.main(["bench", "ops", "--family", "nope"]) == 2
     assert "unknown family" in capsys.readouterr().err
+
+
+def test_descriptor_matches_from_torch():
+    """Our fast kernel-argument descriptor is exactly what wp.from_torch(return_ctype=True) builds."""
+    import warp as wp
+
+    from attbev_warp.ops import _warp
+
+    base = torch.arange(60, dtype=torch.float64).reshape(3, 4, 5)
+    for t in (base, base[:, 1:, ::2], base.transpose(0, 2), torch.empty(0, 3, dtype=torch.int32)):
+        ours, theirs = _warp.arg(t), wp.from_torch(t, requires_grad=False, return_ctype=True)
+        for field in ("data", "grad", "ndim", "flags"):
+            assert getattr(ours, field) == getattr(theirs, field), field
+        assert list(ours.shape)[: t.dim()] == list(theirs.shape)[: t.dim()]
+        assert list(ours.strides)[: t.dim()] == list(theirs.strides)[: t.dim()]

@@ -14,10 +14,17 @@ Rules it enforces, so that no op has to remember them:
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import functools
+import math
+import threading
 
 import torch
 import warp as wp
+
+# The descriptor type wp.from_torch(..., return_ctype=True) returns; not re-exported by Warp
+# 1.19. tests/test_runtime.py checks that ours matches from_torch's field by field.
+from warp._src.types import array_t
 
 
 @functools.cache
@@ -37,15 +44,23 @@ def device(t: torch.Tensor):
     return _device(t.device)
 
 
+@functools.lru_cache(maxsize=16)
+def _warp_stream(torch_stream: torch.cuda.Stream) -> wp.Stream:
+    # Wrapping a stream costs tens of microseconds; the wrapper also keeps the torch stream alive.
+    return wp.stream_from_torch(torch_stream)
+
+
 def stream_scope(t: torch.Tensor):
     """Context that puts this op's Warp launches on torch's current stream of ``t``'s device.
 
-    One scope per op, not per launch: building it costs a few microseconds.
+    One scope per op, not per launch; a no-op on CPU and where Warp already uses that stream.
     """
     if not t.is_cuda:
         return contextlib.nullcontext()
-    init()
-    return wp.ScopedStream(wp.stream_from_torch(t.device), sync_enter=False)
+    current = torch.cuda.current_stream(t.device)
+    if device(t).stream.cuda_stream == current.cuda_stream:
+        return contextlib.nullcontext()
+    return wp.ScopedStream(_warp_stream(current), sync_enter=False)
 
 
 _WP_DTYPES = {
@@ -60,9 +75,16 @@ def wp_dtype(dtype: torch.dtype):
     return _WP_DTYPES[dtype]
 
 
-def arg(t: torch.Tensor, dtype=None):
-    """``t`` as a kernel argument (ctypes descriptor; keeps torch's strides)."""
-    return wp.from_torch(t, dtype=dtype, requires_grad=False, return_ctype=True)
+def arg(t: torch.Tensor) -> array_t:
+    """``t`` (a scalar-dtype tensor of at most 4 dims) as a kernel argument descriptor.
+
+    What ``wp.from_torch(t, requires_grad=False, return_ctype=True)`` builds, in a
+    third of its host time: a pointer, the shape and torch's strides in bytes. The
+    descriptor does not keep ``t`` alive; the op holds its tensors until its launches
+    are queued, and torch's allocator orders any reuse on the same stream.
+    """
+    size = t.element_size()
+    return array_t(t.data_ptr(), 0, t.dim(), t.shape, [s * size for s in t.stride()])
 
 
 def array(t: torch.Tensor, dtype=None) -> wp.array:
@@ -70,15 +92,38 @@ def array(t: torch.Tensor, dtype=None) -> wp.array:
     return wp.from_torch(t, dtype=dtype, requires_grad=False)
 
 
+_recorded = threading.local()  # per thread: a recorded launch is mutated on every call
+
+
 def launch(kernel, dim, inputs, outputs, like: torch.Tensor) -> None:
-    """Launch ``kernel``; ``inputs``/``outputs`` may mix tensors (wrapped here) and scalars."""
-    wp.launch(
-        kernel,
-        dim=dim,
-        inputs=[arg(a) if isinstance(a, torch.Tensor) else a for a in inputs],
-        outputs=[arg(a) for a in outputs],
-        device=device(like),
-    )
+    """Launch ``kernel`` on ``like``'s device; ``inputs``/``outputs`` mix tensors (wrapped here) and scalars.
+
+    The first launch of a kernel on a device goes through ``wp.launch`` (which
+    checks every argument's type) and is recorded; later ones only swap the
+    arguments and launch dimensions of that record, which costs a fraction of
+    ``wp.launch``'s host time. Arrays go in as descriptors, unconverted, so their
+    dtypes must be the kernel's, as on the first call.
+    """
+    if (dim if isinstance(dim, int) else math.prod(dim)) == 0:
+        return
+    dev = device(like)
+    args = [arg(a) if isinstance(a, torch.Tensor) else a for a in (*inputs, *outputs)]
+    cache = _recorded.__dict__.setdefault("launches", {})
+    key = (kernel, dev.alias)
+    cmd = cache.get(key)
+    if cmd is None:
+        cmd = wp.launch(
+            kernel, dim=dim, inputs=args[: len(inputs)], outputs=args[len(inputs) :], device=dev, record_cmd=True
+        )
+        cache[key] = cmd
+    else:
+        cmd.set_dim(dim)
+        for i, a in enumerate(args):
+            if isinstance(a, ctypes.Structure):
+                cmd.set_param_at_index_from_ctype(i, a)
+            else:
+                cmd.set_param_at_index(i, a)
+    cmd.launch()
 
 
 def radix_sort_pairs(keys: torch.Tensor, values: torch.Tensor, count: int, end_bit: int) -> None:

@@ -54,3 +54,27 @@ def sweeps_cloud(num_sweeps: int = 10, device: str | torch.device = "cpu") -> to
         s[:, 4] = 0.05 * k
         sweeps.append(s)
     return torch.cat(sweeps).to(device)
+
+
+# BEVFusion's test-time image augmentation: resize 1600x900 by 0.48, crop to 704x256.
+BEVFUSION_IMG_AUG = ((0.48, 0.0, 0.0, -32.0), (0.0, 0.48, 0.0, -176.0), (0.0, 0.0, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+
+
+def real_rig(device: str | torch.device = "cpu", batch: int = 1) -> dict[str, torch.Tensor]:
+    """The bundled frame's 6-camera calibration as BEVFusion's inputs (float32, [B, 6, 4, 4] / [B, 4, 4]).
+
+    Keys: cam2lidar, camera_intrinsics, lidar2image, img_aug (BEVFusion's test aug), lidar_aug (identity).
+    """
+    from attbev_warp.data import infos
+
+    info = infos.load_info_pkl(sample.INFO_FILE)["data_list"][0]
+    rig = infos.camera_rig(info, sample.CAMERAS)
+    rep = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device).expand(batch, *a.shape).contiguous()  # noqa: E731
+    img_aug = torch.tensor(BEVFUSION_IMG_AUG).expand(len(sample.CAMERAS), 4, 4)
+    return {
+        "cam2lidar": rep(rig["cam2lidar"]),
+        "camera_intrinsics": rep(rig["cam2img"]),
+        "lidar2image": rep(rig["lidar2image"]),
+        "img_aug": rep(img_aug.numpy()),
+        "lidar_aug": torch.eye(4, device=device).expand(batch, 4, 4).contiguous(),
+    }

@@ -32,13 +32,23 @@ DEBUG_SCRIPT = textwrap.dedent(
     h = ops.hard_voxelize(pts, vs, pcr, 4, 500)
     assert all(torch.equal(x, y) for x, y in zip(h, ops.hard_voxelize_reference(pts, vs, pcr, 4, 500)))
     assert ops.unique_keys(torch.tensor([3, -1, 3], device=device)).keys.tolist() == [3]
+    from attbev_warp.testing import real_frame_points, real_rig
+    rig = real_rig(device)
+    small = dict(image_size=(64, 176), feature_size=(8, 22), dbound=(1.0, 60.0, 4.0))
+    geometry = ops.frustum_geometry(rig["cam2lidar"], rig["camera_intrinsics"], rig["img_aug"], rig["lidar_aug"], **small)
+    geometry[0, 0, 0, 0, 0] = math.nan
+    plan = ops.bev_pool_plan(geometry, exact_bevfusion=True)
+    depth = torch.rand(geometry.shape[:5], device=device, requires_grad=True)
+    feats = torch.rand((1, 6, 3, 8, 22), device=device, requires_grad=True)
+    ops.bev_pool(depth, feats, plan).sum().backward()
+    ops.points_to_depth([real_frame_points(device)], rig["lidar2image"], rig["img_aug"], rig["lidar_aug"])
     print("debug-ok")
     """
 )
 
 
 def test_debug_mode_kernels_stay_in_bounds(device):
-    """Every voxel kernel under Warp's debug mode (bounds checks), in a subprocess: an OOB access kills it."""
+    """Every voxel and camera kernel under Warp's debug mode (bounds checks), in a subprocess: an OOB access kills it."""
     proc = subprocess.run([sys.executable, "-c", DEBUG_SCRIPT, str(device)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     assert "debug-ok" in proc.stdout

@@ -1,5 +1,15 @@
 """Warp kernels as torch ops (``torch.ops.attbev.*``), each with a pure-torch ``*_reference``."""
 
+from attbev_warp.ops.camera import (
+    BEVPoolPlan,
+    bev_pool,
+    bev_pool_plan,
+    bev_pool_reference,
+    frustum_geometry,
+    frustum_geometry_reference,
+    points_to_depth,
+    points_to_depth_reference,
+)
 from attbev_warp.ops.scatter import dynamic_scatter, dynamic_scatter_reference
 from attbev_warp.ops.voxelize import (
     HardVoxels,
@@ -14,6 +24,14 @@ from attbev_warp.ops.voxelize import (
 )
 
 __all__ = [
+    "BEVPoolPlan",
+    "bev_pool",
+    "bev_pool_plan",
+    "bev_pool_reference",
+    "frustum_geometry",
+    "frustum_geometry_reference",
+    "points_to_depth",
+    "points_to_depth_reference",
     "HardVoxels",
     "UniqueKeys",
     "Voxels",

@@ -75,16 +75,19 @@ def wp_dtype(dtype: torch.dtype):
     return _WP_DTYPES[dtype]
 
 
-def arg(t: torch.Tensor) -> array_t:
-    """``t`` (a scalar-dtype tensor of at most 4 dims) as a kernel argument descriptor.
+def arg(t: torch.Tensor, inner: int = 0) -> array_t:
+    """``t`` as a kernel argument descriptor; its last ``inner`` dims (contiguous) form
+    the element (e.g. 2 for a ``wp.mat33`` array from a [..., 3, 3] tensor).
 
     What ``wp.from_torch(t, requires_grad=False, return_ctype=True)`` builds, in a
-    third of its host time: a pointer, the shape and torch's strides in bytes. The
-    descriptor does not keep ``t`` alive; the op holds its tensors until its launches
-    are queued, and torch's allocator orders any reuse on the same stream.
+    third of its host time: a pointer, the shape and torch's strides in bytes (at
+    most 4 dims remain). The descriptor does not keep ``t`` alive; the op holds its
+    tensors until its launches are queued, and torch's allocator orders any reuse on
+    the same stream.
     """
     size = t.element_size()
-    return array_t(t.data_ptr(), 0, t.dim(), t.shape, [s * size for s in t.stride()])
+    ndim = t.dim() - inner
+    return array_t(t.data_ptr(), 0, ndim, t.shape[:ndim], [s * size for s in t.stride()[:ndim]])
 
 
 def array(t: torch.Tensor, dtype=None) -> wp.array:

@@ -1,0 +1,575 @@
+"""Camera view transform ops (BEVFusion's DepthLSSTransform): frustum geometry, bev_pool, LiDAR depth map.
+
+The lifted frustum (depth x feature, 2M x 80 floats for nuScenes) is never
+materialised: :func:`bev_pool` sums ``depth * feats`` per BEV cell straight from the
+two inputs, following a :class:`BEVPoolPlan` that depends only on the calibration
+and is built once (:func:`bev_pool_plan`). Everything runs on CPU too.
+
+Layouts (BEVFusion's):
+
+* frustum points: ``[B, N, D, fH, fW, 3]`` (x, y, z) in the augmented LiDAR frame.
+* depth: ``[B, N, D, fH, fW]``; feats: ``[B, N, C, fH, fW]``.
+* BEV: ``[B, Z*C, X, Y]``: rows = x, columns = y, channel = z * C + c.
+
+Cell index along an axis: ``floor((p - lo) / size)``, kept when ``0 <= cell < count``.
+BEVFusion computes ``((p - lo) / size).long()``, which truncates toward zero, so a
+point up to one cell *below* the lower bound lands in cell 0; pass
+``exact_bevfusion=True`` to reproduce that.
+"""
+
+from __future__ import annotations
+
+from typing import List, NamedTuple, Sequence, Tuple
+
+import torch
+import warp as wp
+from torch import Tensor
+
+from attbev_warp.kernels import frustum as K
+from attbev_warp.ops import _checks, _warp
+
+_NATIVE = (torch.float32, torch.float64)
+
+
+# --- frustum geometry ---------------------------------------------------------------------
+
+
+def frustum_values(image_size, feature_size, dbound, device=None) -> tuple[Tensor, Tensor, Tensor]:
+    """BEVFusion's frustum axes: u = linspace(0, W-1, fW), v = linspace(0, H-1, fH), d = arange(*dbound), float32."""
+    (h, w), (fh, fw) = image_size, feature_size
+    return (
+        torch.linspace(0, w - 1, fw, dtype=torch.float32, device=device),
+        torch.linspace(0, h - 1, fh, dtype=torch.float32, device=device),
+        torch.arange(*dbound, dtype=torch.float32, device=device),
+    )
+
+
+def frustum_geometry(
+    cam2lidar: Tensor,
+    camera_intrinsics: Tensor,
+    img_aug: Tensor,
+    lidar_aug: Tensor,
+    image_size: Sequence[int] = (256, 704),
+    feature_size: Sequence[int] = (32, 88),
+    dbound: Sequence[float] = (1.0, 60.0, 0.5),
+) -> Tensor:
+    """Every frustum point of every camera in the (augmented) LiDAR frame, as BEVFusion's get_geometry.
+
+    Args:
+        cam2lidar: [B, N, 4, 4] rigid camera -> LiDAR transforms.
+        camera_intrinsics: [B, N, 4, 4] or [B, N, 3, 3]; K = [..., :3, :3].
+        img_aug: [B, N, 4, 4] image augmentation (resize/crop/flip/rotate) applied to the images.
+        lidar_aug: [B, 4, 4] LiDAR augmentation applied to the points.
+        image_size: (H, W) of the network input; feature_size: (fH, fW) of the camera features.
+        dbound: (start, stop, step) of the depth bins (D = len(arange(*dbound))).
+
+    Returns:
+        float32 [B, N, D, fH, fW, 3]: (x, y, z) of the pixel (u, v) = (linspace(0, W-1, fW)[j],
+        linspace(0, H-1, fH)[i]) at depth d: undo the image augmentation, unproject with K,
+        camera -> LiDAR, LiDAR augmentation. Matrices are combined in float32.
+    """
+    b, n = _check_rig(cam2lidar, camera_intrinsics, img_aug, lidar_aug)
+    us, vs, ds = frustum_values(image_size, feature_size, dbound, cam2lidar.device)
+    undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans = _frustum_transforms(
+        cam2lidar, camera_intrinsics, img_aug, lidar_aug
+    )
+    geometry = torch.ops.attbev.frustum_geometry(us, vs, ds, undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans)
+    return geometry.view(b, n, ds.shape[0], vs.shape[0], us.shape[0], 3)
+
+
+def _check_rig(cam2lidar, camera_intrinsics, img_aug, lidar_aug) -> tuple[int, int]:
+    _checks.tensor("cam2lidar", cam2lidar, ndim=4, dtypes=_checks.FLOAT_DTYPES)
+    b, n = cam2lidar.shape[:2]
+    dev = cam2lidar.device
+    for name, t, shapes in (
+        ("cam2lidar", cam2lidar, [(b, n, 4, 4)]),
+        ("camera_intrinsics", camera_intrinsics, [(b, n, 4, 4), (b, n, 3, 3)]),
+        ("img_aug", img_aug, [(b, n, 4, 4)]),
+        ("lidar_aug", lidar_aug, [(b, 4, 4)]),
+    ):
+        _checks.tensor(name, t, dtypes=_checks.FLOAT_DTYPES, device=dev)
+        if tuple(t.shape) not in shapes:
+            raise ValueError(f"{name} must have shape {' or '.join(map(str, shapes))}, got {tuple(t.shape)}")
+    return b, n
+
+
+def _frustum_transforms(cam2lidar, camera_intrinsics, img_aug, lidar_aug):
+    """Per camera, flattened to B*N: inverse image rotation, image translation, and the rotation and
+    translation of lidar_aug * cam2lidar * K^-1 (BEVFusion's get_geometry chain, combined)."""
+    b, n = cam2lidar.shape[:2]
+    f = lambda t: t.float()  # noqa: E731 - BEVFusion runs the view transform in float32
+    aug_rot = f(lidar_aug[:, None, :3, :3]).expand(b, n, 3, 3)
+    aug_trans = f(lidar_aug[:, None, :3, 3]).expand(b, n, 3)
+    combine = f(cam2lidar[..., :3, :3]) @ torch.inverse(f(camera_intrinsics[..., :3, :3]))
+    to_lidar_rot = aug_rot @ combine
+    to_lidar_trans = (aug_rot @ f(cam2lidar[..., :3, 3, None]))[..., 0] + aug_trans
+    undo_img_rot = torch.inverse(f(img_aug[..., :3, :3]))
+    img_trans = f(img_aug[..., :3, 3])
+    return tuple(t.reshape(b * n, *t.shape[2:]).contiguous() for t in (undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans))
+
+
+@torch.library.custom_op("attbev::frustum_geometry", mutates_args=())
+def _frustum_geometry_op(
+    us: Tensor, vs: Tensor, ds: Tensor, undo_img_rot: Tensor, img_trans: Tensor, to_lidar_rot: Tensor, to_lidar_trans: Tensor
+) -> Tensor:
+    cams, depth_bins, pixels = undo_img_rot.shape[0], ds.shape[0], vs.shape[0] * us.shape[0]
+    geometry = us.new_empty((cams, depth_bins, pixels, 3))
+    with _warp.stream_scope(us):
+        _warp.launch(
+            K.frustum_points,
+            (cams, depth_bins, pixels),
+            [us, vs, ds, _warp.arg(undo_img_rot, 2), _warp.arg(img_trans, 1), _warp.arg(to_lidar_rot, 2),
+             _warp.arg(to_lidar_trans, 1)],
+            [geometry],
+            us,
+        )
+    return geometry
+
+
+@_frustum_geometry_op.register_fake
+def _(us, vs, ds, undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans):
+    return us.new_empty((undo_img_rot.shape[0], ds.shape[0], vs.shape[0] * us.shape[0], 3))
+
+
+def frustum_geometry_reference(
+    cam2lidar: Tensor,
+    camera_intrinsics: Tensor,
+    img_aug: Tensor,
+    lidar_aug: Tensor,
+    image_size: Sequence[int] = (256, 704),
+    feature_size: Sequence[int] = (32, 88),
+    dbound: Sequence[float] = (1.0, 60.0, 0.5),
+) -> Tensor:
+    """BEVFusion's get_geometry step by step, in the inputs' dtype (use float64 for a tight reference)."""
+    dt = cam2lidar.dtype
+    us, vs, ds = (t.to(dt) for t in frustum_values(image_size, feature_size, dbound, cam2lidar.device))
+    d, h, w = ds.shape[0], vs.shape[0], us.shape[0]
+    frustum = torch.stack(
+        [us.view(1, 1, w).expand(d, h, w), vs.view(1, h, 1).expand(d, h, w), ds.view(d, 1, 1).expand(d, h, w)], -1
+    )
+    p = frustum[None, None] - img_aug[:, :, None, None, None, :3, 3]
+    p = (torch.inverse(img_aug[:, :, :3, :3])[:, :, None, None, None] @ p[..., None])[..., 0]
+    p = torch.cat([p[..., :2] * p[..., 2:3], p[..., 2:3]], -1)
+    combine = cam2lidar[..., :3, :3] @ torch.inverse(camera_intrinsics[..., :3, :3].to(dt))
+    p = (combine[:, :, None, None, None] @ p[..., None])[..., 0] + cam2lidar[:, :, None, None, None, :3, 3]
+    p = (lidar_aug[:, None, None, None, None, :3, :3] @ p[..., None])[..., 0] + lidar_aug[:, None, None, None, None, :3, 3]
+    return p
+
+
+# --- bev_pool plan ------------------------------------------------------------------------
+
+
+class BEVPoolPlan(NamedTuple):
+    """Which frustum points reach which BEV cell, for a fixed calibration (tensors only; see :func:`bev_pool_plan`).
+
+    Kept points (K) are sorted by BEV cell (stable, so by frustum index within a cell):
+
+    * ranks_depth int32 [K]: flat index into depth ``[B, N, D, fH, fW]``.
+    * ranks_feat int32 [K]: flat pixel index ``(b * N + n) * fH * fW + h * fW + w``.
+    * ranks_bev int32 [K]: flat cell ``((b * Z + z) * X + x) * Y + y``.
+    * interval_starts / interval_lengths / interval_cells int32 [I]: one run per non-empty cell.
+    * feat_order int32 [K]: the kept points grouped by pixel (stable), for the feature gradient;
+      feat_starts / feat_lengths / feat_pixels int32 [P]: one run per pixel that reaches the grid.
+    * depth_shape (B, N, D, fH, fW) and bev_shape (B, Z, X, Y): plain int tuples (known without a sync).
+    """
+
+    ranks_depth: Tensor
+    ranks_feat: Tensor
+    ranks_bev: Tensor
+    interval_starts: Tensor
+    interval_lengths: Tensor
+    interval_cells: Tensor
+    feat_order: Tensor
+    feat_starts: Tensor
+    feat_lengths: Tensor
+    feat_pixels: Tensor
+    depth_shape: tuple[int, int, int, int, int]
+    bev_shape: tuple[int, int, int, int]
+
+    def to(self, device) -> "BEVPoolPlan":
+        return BEVPoolPlan(*(t.to(device) for t in self[:10]), self.depth_shape, self.bev_shape)
+
+    @property
+    def device(self) -> torch.device:
+        return self.ranks_depth.device
+
+
+def bev_pool_plan(
+    geometry: Tensor,
+    xbound: Sequence[float] = (-54.0, 54.0, 0.3),
+    ybound: Sequence[float] = (-54.0, 54.0, 0.3),
+    zbound: Sequence[float] = (-10.0, 10.0, 20.0),
+    *,
+    exact_bevfusion: bool = False,
+) -> BEVPoolPlan:
+    """Plan the pooling of frustum points into BEV cells (build once per calibration, reuse per frame).
+
+    Args:
+        geometry: [B, N, D, fH, fW, 3] frustum points (:func:`frustum_geometry`). Non-finite
+            points are dropped.
+        xbound, ybound, zbound: (lo, hi, size) per axis; count = round((hi - lo) / size).
+        exact_bevfusion: truncate toward zero like BEVFusion's ``.long()`` (see module doc)
+            instead of flooring.
+
+    Returns:
+        :class:`BEVPoolPlan` on geometry's device. Built with Warp scans and radix sorts; its
+        only host syncs read the sizes of its outputs.
+    """
+    _checks.tensor("geometry", geometry, ndim=6, dtypes=_checks.FLOAT_DTYPES)
+    if geometry.shape[-1] != 3:
+        raise ValueError(f"geometry must be [B, N, D, fH, fW, 3], got {tuple(geometry.shape)}")
+    lo, size, counts = _bev_grid(xbound, ybound, zbound)
+    tensors = torch.ops.attbev.bev_pool_plan(geometry.float().contiguous(), lo, size, counts, exact_bevfusion)
+    b = geometry.shape[0]
+    return BEVPoolPlan(*tensors, tuple(geometry.shape[:5]), (b, counts[2], counts[0], counts[1]))
+
+
+def _bev_grid(xbound, ybound, zbound) -> tuple[List[float], List[float], List[int]]:
+    lo, size, counts = [], [], []
+    for name, bound in (("xbound", xbound), ("ybound", ybound), ("zbound", zbound)):
+        vals = _checks._floats(name, bound, 3)
+        if not (vals[2] > 0 and vals[1] > vals[0]):
+            raise ValueError(f"{name} must be (lo, hi, size) with hi > lo and size > 0, got {list(vals)}")
+        lo.append(vals[0])
+        size.append(vals[2])
+        counts.append(max(int(round((vals[1] - vals[0]) / vals[2])), 1))
+    return lo, size, counts
+
+
+def _runs(sorted_keys: Tensor, count: int, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(starts, lengths, keys) of the runs of equal values in sorted_keys[:count]."""
+    dev = like.device
+    heads = torch.empty(count, dtype=torch.int32, device=dev)
+    run_id = torch.empty(count, dtype=torch.int32, device=dev)
+    _warp.launch(K.mark_runs, count, [sorted_keys], [heads], like)
+    _warp.scan(heads, run_id, inclusive=True)
+    runs = int(run_id[count - 1]) if count else 0
+    starts = torch.empty(runs, dtype=torch.int32, device=dev)
+    lengths = torch.empty(runs, dtype=torch.int32, device=dev)
+    _warp.launch(K.run_bounds, count, [heads, run_id, count], [starts, lengths], like)
+    return starts, lengths, sorted_keys[:count][starts.long()]
+
+
+@torch.library.custom_op("attbev::bev_pool_plan", mutates_args=())
+def _bev_pool_plan_op(
+    geometry: Tensor, lo: List[float], size: List[float], counts: List[int], exact_bevfusion: bool
+) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    b, n, d, fh, fw, _ = geometry.shape
+    dev, total, pixels = geometry.device, geometry[..., 0].numel(), fh * fw
+    gx, gy, gz = counts
+    i32 = dict(dtype=torch.int32, device=dev)
+    cell = torch.empty(total, **i32)
+    kept = torch.empty(total, **i32)
+    kept_rank = torch.empty(total, **i32)
+    with _warp.stream_scope(geometry):
+        _warp.launch(
+            K.frustum_cells,
+            total,
+            [geometry.view(total, 3), wp.vec3(lo), wp.vec3(size), wp.vec3i(counts), total // b, int(exact_bevfusion)],
+            [cell, kept],
+            geometry,
+        )
+        _warp.scan(kept, kept_rank, inclusive=True)
+        k = int(kept_rank[total - 1]) if total else 0  # host sync: the number of kept points
+        cells = torch.empty(2 * k, **i32)  # 2k: the radix sort's scratch half
+        order = torch.empty(2 * k, **i32)
+        depth_idx = torch.empty(k, **i32)
+        feat_idx = torch.empty(k, **i32)
+        _warp.launch(K.compact_frustum_points, total, [cell, kept, kept_rank, d, pixels], [cells, depth_idx, feat_idx], geometry)
+        order[:k] = torch.arange(k, **i32)
+        _warp.radix_sort_pairs(cells, order, k, (b * gz * gx * gy - 1).bit_length())
+        ranks_depth = torch.empty(k, **i32)
+        ranks_feat = torch.empty(2 * k, **i32)
+        _warp.launch(K.gather_by_order, k, [order, depth_idx], [ranks_depth], geometry)
+        _warp.launch(K.gather_by_order, k, [order, feat_idx], [ranks_feat], geometry)
+        ranks_bev = cells[:k].clone()
+        interval_starts, interval_lengths, interval_cells = _runs(cells, k, geometry)
+        # Group the points by pixel for the feature gradient (stable: by cell order within a pixel).
+        feat_order = torch.empty(2 * k, **i32)
+        feat_order[:k] = torch.arange(k, **i32)
+        feat_keys = ranks_feat.clone()
+        _warp.radix_sort_pairs(feat_keys, feat_order, k, (b * n * pixels - 1).bit_length())
+        feat_starts, feat_lengths, feat_pixels = _runs(feat_keys, k, geometry)
+    return (ranks_depth, ranks_feat[:k].clone(), ranks_bev, interval_starts, interval_lengths, interval_cells,
+            feat_order[:k].clone(), feat_starts, feat_lengths, feat_pixels)
+
+
+@_bev_pool_plan_op.register_fake
+def _(geometry, lo, size, counts, exact_bevfusion):
+    ctx = torch.library.get_ctx()
+    k, i, p = ctx.new_dynamic_size(), ctx.new_dynamic_size(), ctx.new_dynamic_size()
+    e = lambda m: geometry.new_empty((m,), dtype=torch.int32)  # noqa: E731
+    return e(k), e(k), e(k), e(i), e(i), e(i), e(k), e(p), e(p), e(p)
+
+
+# --- bev_pool -----------------------------------------------------------------------------
+
+
+def _feat_layout(feats: Tensor) -> tuple[Tensor, int]:
+    """(feats, inner): inner = fH*fW for channels-first storage, 1 for channels-last; else a contiguous copy."""
+    if feats.is_contiguous():
+        return feats, feats.shape[3] * feats.shape[4]
+    if feats.permute(0, 1, 3, 4, 2).is_contiguous():
+        return feats, 1
+    return feats.contiguous(), feats.shape[3] * feats.shape[4]
+
+
+def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
+    """Splat depth x feature of every frustum point into its BEV cell, without the lifted frustum.
+
+    Args:
+        depth: [B, N, D, fH, fW] depth distribution per pixel (BEVFusion: softmax over D).
+        feats: [B, N, C, fH, fW] context features, channels-first as a conv writes them; a
+            tensor of that shape with channels-last storage is read in place.
+        plan: :func:`bev_pool_plan` of the rig, on the same device.
+
+    Returns:
+        [B, Z*C, X, Y] (channel z * C + c): out[b, z*C + c, x, y] = sum over the frustum points
+        in cell (x, y, z) of depth * feats[..., c]. float16/bfloat16 are pooled in float32 and
+        returned in their dtype. Differentiable in depth and feats; deterministic (fixed sum
+        order, no float atomics) forward and backward.
+    """
+    _checks.tensor("depth", depth, ndim=5, dtypes=_checks.FLOAT_DTYPES)
+    _checks.tensor("feats", feats, ndim=5, dtypes=_checks.FLOAT_DTYPES, device=depth.device)
+    if not isinstance(plan, BEVPoolPlan):
+        raise TypeError(f"plan must be a BEVPoolPlan (from bev_pool_plan), got {type(plan).__name__}")
+    if plan.device != depth.device:
+        raise ValueError(f"plan is on {plan.device} but depth is on {depth.device}; move it with plan.to(device)")
+    b, n, d, fh, fw = plan.depth_shape
+    if tuple(depth.shape) != (b, n, d, fh, fw):
+        raise ValueError(f"depth must be [B, N, D, fH, fW] = {[b, n, d, fh, fw]} (the plan's), got {list(depth.shape)}")
+    if feats.shape[:2] != depth.shape[:2] or feats.shape[3:] != depth.shape[3:]:
+        raise ValueError(f"feats must be [B, N, C, fH, fW] = {[b, n, 'C', fh, fw]}, got {list(feats.shape)}")
+    _, gz, gx, gy = plan.bev_shape
+    dtype = torch.promote_types(depth.dtype, feats.dtype)
+    compute = dtype if dtype in _NATIVE else torch.float32
+    x, inner = _feat_layout(feats.to(compute))
+    out = torch.ops.attbev.bev_pool(
+        depth.to(compute).contiguous(), x, inner, plan.ranks_depth, plan.ranks_feat, plan.ranks_bev,
+        plan.interval_starts, plan.interval_lengths, plan.interval_cells, plan.feat_order, plan.feat_starts,
+        plan.feat_lengths, plan.feat_pixels, list(plan.bev_shape), gx * gy,
+    )
+    return out.to(dtype)
+
+
+def _bev_out_shape(feats: Tensor, bev_shape: List[int]) -> tuple[int, int, int, int]:
+    b, gz, gx, gy = bev_shape
+    return b, gz * feats.shape[2], gx, gy
+
+
+@torch.library.custom_op("attbev::bev_pool", mutates_args=())
+def _bev_pool_op(
+    depth: Tensor, feats: Tensor, feat_inner: int, ranks_depth: Tensor, ranks_feat: Tensor, ranks_bev: Tensor,
+    interval_starts: Tensor, interval_lengths: Tensor, interval_cells: Tensor, feat_order: Tensor,
+    feat_starts: Tensor, feat_lengths: Tensor, feat_pixels: Tensor, bev_shape: List[int], out_inner: int,
+) -> Tensor:
+    """out: [B, Z*C, X, Y] buffer; out_inner = X*Y writes that layout, 1 writes [B, Z, X, Y, C] into it."""
+    c = feats.shape[2]
+    out = depth.new_zeros(_bev_out_shape(feats, bev_shape))  # cells no point reaches stay 0
+    with _warp.stream_scope(depth):
+        _warp.launch(
+            K.BEV_POOL_FORWARD[_warp.wp_dtype(depth.dtype)],
+            (interval_starts.shape[0], c),
+            [_flat(depth), _flat(feats), feat_inner, ranks_depth, ranks_feat, interval_starts, interval_lengths,
+             interval_cells, c, out_inner],
+            [out.view(-1)],
+            depth,
+        )
+    return out
+
+
+def _flat(t: Tensor) -> Tensor:
+    """A 1-D view of t's storage in memory order (t is contiguous or channels-last contiguous)."""
+    return t.as_strided((t.numel(),), (1,))
+
+
+@_bev_pool_op.register_fake
+def _(depth, feats, feat_inner, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths,
+      interval_cells, feat_order, feat_starts, feat_lengths, feat_pixels, bev_shape, out_inner):
+    return depth.new_empty(_bev_out_shape(feats, bev_shape))
+
+
+@torch.library.custom_op("attbev::bev_pool_backward", mutates_args=())
+def _bev_pool_backward_op(
+    grad_out: Tensor, depth: Tensor, feats: Tensor, feat_inner: int, ranks_depth: Tensor, ranks_feat: Tensor,
+    ranks_bev: Tensor, feat_order: Tensor, feat_starts: Tensor, feat_lengths: Tensor, feat_pixels: Tensor,
+    out_inner: int,
+) -> Tuple[Tensor, Tensor]:
+    c = feats.shape[2]
+    grad_out = grad_out.contiguous()
+    grad_depth = torch.zeros_like(depth)  # frustum points outside the grid get no gradient
+    grad_feats = torch.zeros_like(feats)  # same memory layout as feats, so feat_inner still applies
+    wt = _warp.wp_dtype(depth.dtype)
+    with _warp.stream_scope(depth):
+        _warp.launch(
+            K.BEV_POOL_BACKWARD_DEPTH[wt],
+            ranks_depth.shape[0],
+            [_flat(grad_out), _flat(feats), feat_inner, ranks_depth, ranks_feat, ranks_bev, c, out_inner],
+            [_flat(grad_depth)],
+            depth,
+        )
+        _warp.launch(
+            K.BEV_POOL_BACKWARD_FEATS[wt],
+            (feat_starts.shape[0], c),
+            [_flat(grad_out), _flat(depth), ranks_depth, ranks_bev, feat_order, feat_starts, feat_lengths,
+             feat_pixels, feat_inner, c, out_inner],
+            [_flat(grad_feats)],
+            depth,
+        )
+    return grad_depth, grad_feats
+
+
+@_bev_pool_backward_op.register_fake
+def _(grad_out, depth, feats, feat_inner, ranks_depth, ranks_feat, ranks_bev, feat_order, feat_starts,
+      feat_lengths, feat_pixels, out_inner):
+    return torch.empty_like(depth), torch.empty_like(feats)
+
+
+def _bev_pool_setup(ctx, inputs, output):
+    depth, feats, feat_inner, ranks_depth, ranks_feat, ranks_bev, *_rest = inputs
+    feat_order, feat_starts, feat_lengths, feat_pixels = inputs[9:13]
+    ctx.save_for_backward(depth, feats, ranks_depth, ranks_feat, ranks_bev, feat_order, feat_starts, feat_lengths,
+                          feat_pixels)
+    ctx.feat_inner, ctx.out_inner = feat_inner, inputs[14]
+
+
+def _bev_pool_backward(ctx, grad_out):
+    depth, feats, ranks_depth, ranks_feat, ranks_bev, feat_order, feat_starts, feat_lengths, feat_pixels = (
+        ctx.saved_tensors
+    )
+    grad_depth, grad_feats = torch.ops.attbev.bev_pool_backward(
+        grad_out, depth, feats, ctx.feat_inner, ranks_depth, ranks_feat, ranks_bev, feat_order, feat_starts,
+        feat_lengths, feat_pixels, ctx.out_inner,
+    )
+    return (grad_depth, grad_feats) + (None,) * 13
+
+
+_bev_pool_op.register_autograd(_bev_pool_backward, setup_context=_bev_pool_setup)
+
+
+def bev_pool_reference(
+    depth: Tensor,
+    feats: Tensor,
+    geometry: Tensor,
+    xbound: Sequence[float] = (-54.0, 54.0, 0.3),
+    ybound: Sequence[float] = (-54.0, 54.0, 0.3),
+    zbound: Sequence[float] = (-10.0, 10.0, 20.0),
+    *,
+    exact_bevfusion: bool = False,
+) -> Tensor:
+    """The lifted frustum (depth ⊗ feats, materialised) + ``index_add`` into the BEV grid. For tests and benchmarks."""
+    lo, size, (gx, gy, gz) = _bev_grid(xbound, ybound, zbound)
+    b, n, d, fh, fw = depth.shape
+    c = feats.shape[2]
+    lifted = (depth[:, :, None] * feats[:, :, :, None]).permute(0, 1, 3, 4, 5, 2).reshape(-1, c)
+    f = (geometry.reshape(-1, 3).float() - torch.tensor(lo, device=depth.device)) / torch.tensor(size, device=depth.device)
+    idx = (f.trunc() if exact_bevfusion else f.floor())
+    kept = ((idx >= 0) & (idx < torch.tensor([gx, gy, gz], device=depth.device))).all(1)
+    idx = torch.where(kept[:, None], idx, 0).long()
+    batch = torch.arange(b, device=depth.device).repeat_interleave(n * d * fh * fw)
+    cell = ((batch * gz + idx[:, 2]) * gx + idx[:, 0]) * gy + idx[:, 1]
+    out = lifted.new_zeros((b * gz * gx * gy, c)).index_add(0, cell[kept], lifted[kept])
+    return out.view(b, gz, gx, gy, c).permute(0, 1, 4, 2, 3).reshape(b, gz * c, gx, gy)
+
+
+# --- points_to_depth ----------------------------------------------------------------------
+
+
+def points_to_depth(
+    points: Sequence[Tensor],
+    lidar2image: Tensor,
+    img_aug: Tensor,
+    lidar_aug: Tensor,
+    image_size: Sequence[int] = (256, 704),
+) -> Tensor:
+    """Sparse depth image of the LiDAR points in every camera (BEVFusion's dtransform input).
+
+    Args:
+        points: B clouds [N_i, >= 3] (x, y, z first) in the augmented LiDAR frame. Not modified
+            (BEVFusion edits them in place).
+        lidar2image: [B, N, 4, 4] = cam2img @ lidar2cam; img_aug: [B, N, 4, 4]; lidar_aug: [B, 4, 4].
+        image_size: (H, W).
+
+    Returns:
+        float32 [B, N, 1, H, W]: per pixel the camera depth (metres) of the *nearest* point
+        that lands there, 0 where none does. A point is undone through lidar_aug, projected,
+        moved by img_aug, and kept when 0 <= row < H, 0 <= col < W and depth > 0; its pixel is
+        (int(row), int(col)). BEVFusion lets the last write win (nondeterministic on CUDA);
+        the nearest is what a depth image should hold and is deterministic.
+    """
+    if isinstance(points, Tensor) or not isinstance(points, Sequence):
+        raise TypeError("points must be a sequence of B tensors [N_i, >= 3]")
+    _checks.tensor("lidar2image", lidar2image, ndim=4, dtypes=_checks.FLOAT_DTYPES)
+    b, n = lidar2image.shape[:2]
+    dev = lidar2image.device
+    if tuple(lidar2image.shape[2:]) != (4, 4):
+        raise ValueError(f"lidar2image must be [B, N, 4, 4], got {tuple(lidar2image.shape)}")
+    for name, t, shape in (("img_aug", img_aug, (b, n, 4, 4)), ("lidar_aug", lidar_aug, (b, 4, 4))):
+        _checks.tensor(name, t, dtypes=_checks.FLOAT_DTYPES, device=dev)
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name} must have shape {shape}, got {tuple(t.shape)}")
+    if len(points) != b:
+        raise ValueError(f"points must hold B = {b} clouds (lidar2image's batch), got {len(points)}")
+    for i, p in enumerate(points):
+        _checks.points(f"points[{i}]", p)
+        _checks.tensor(f"points[{i}]", p, device=dev)
+    xyz = torch.cat([p[:, :3].float() for p in points]) if b else torch.empty((0, 3), device=dev)
+    sample = torch.repeat_interleave(torch.arange(b, device=dev, dtype=torch.int32),
+                                     torch.tensor([len(p) for p in points], device=dev))
+    h, w = (int(v) for v in image_size)
+    undo_rot = torch.inverse(lidar_aug[:, :3, :3].float()).contiguous()
+    trans = lidar_aug[:, :3, 3].float().contiguous()
+    depth = torch.ops.attbev.points_to_depth(
+        xyz, sample, undo_rot, trans, lidar2image.float().reshape(b * n, 4, 4).contiguous(),
+        img_aug.float().reshape(b * n, 4, 4).contiguous(), n, h, w,
+    )
+    return depth.view(b, n, 1, h, w)
+
+
+@torch.library.custom_op("attbev::points_to_depth", mutates_args=())
+def _points_to_depth_op(
+    xyz: Tensor, sample: Tensor, undo_rot: Tensor, trans: Tensor, lidar2image: Tensor, img_aug: Tensor,
+    cameras: int, height: int, width: int,
+) -> Tensor:
+    depth = torch.full((lidar2image.shape[0], height * width), float("inf"), device=xyz.device)
+    with _warp.stream_scope(xyz):
+        _warp.launch(
+            K.project_points_nearest,
+            (xyz.shape[0], cameras),
+            [xyz, sample, cameras, _warp.arg(undo_rot, 2), _warp.arg(trans, 1), _warp.arg(lidar2image, 2),
+             _warp.arg(img_aug, 2), height, width],
+            [depth],
+            xyz,
+        )
+        _warp.launch(K.clear_empty_pixels, tuple(depth.shape), [], [depth], xyz)
+    return depth
+
+
+@_points_to_depth_op.register_fake
+def _(xyz, sample, undo_rot, trans, lidar2image, img_aug, cameras, height, width):
+    return xyz.new_empty((lidar2image.shape[0], height * width))
+
+
+def points_to_depth_reference(
+    points: Sequence[Tensor], lidar2image: Tensor, img_aug: Tensor, lidar_aug: Tensor, image_size=(256, 704)
+) -> Tensor:
+    """BEVFusion's depth-image loop in torch (on copies), with the nearest point winning. For tests."""
+    b, n = lidar2image.shape[:2]
+    h, w = image_size
+    out = torch.zeros((b, n, h * w), dtype=lidar2image.dtype, device=lidar2image.device)
+    for i, p in enumerate(points):
+        pts = p[:, :3].to(lidar2image.dtype) - lidar_aug[i, :3, 3]
+        pts = pts @ torch.inverse(lidar_aug[i, :3, :3]).T
+        for cam in range(n):
+            q = pts @ lidar2image[i, cam, :3, :3].T + lidar2image[i, cam, :3, 3]
+            dist = q[:, 2].clone()
+            z = q[:, 2].clamp(1e-5, 1e5)
+            q = torch.stack([q[:, 0] / z, q[:, 1] / z, z], 1)
+            q = q @ img_aug[i, cam, :3, :3].T + img_aug[i, cam, :3, 3]
+            row, col = q[:, 1], q[:, 0]
+            keep = (dist > 0) & (row >= 0) & (row < h) & (col >= 0) & (col < w)
+            pix = row[keep].long() * w + col[keep].long()
+            img = torch.full((h * w,), float("inf"), dtype=out.dtype, device=out.device)
+            img = img.scatter_reduce(0, pix, dist[keep], "amin")
+            out[i, cam] = torch.where(torch.isinf(img), 0, img)
+    return out.view(b, n, 1, h, w)

@@ -1,0 +1,306 @@
+# SPDX-License-Identifier: Apache-2.0
+###########################################################################
+# Frustum -> BEV
+#
+# Warp kernels of the camera view transform (torch ops in
+# attbev_warp.ops.camera):
+#   * frustum geometry: every (depth bin, feature pixel) of every camera in
+#     the augmented LiDAR frame, without Python loops over cameras,
+#   * the bev_pool plan: BEV cell of each frustum point, compaction of the
+#     kept points and their interval structure (built once per calibration),
+#   * bev_pool forward and backward over the plan, summing depth x feature
+#     products without materialising the lifted frustum and without atomics,
+#   * the sparse LiDAR depth image (nearest point wins).
+###########################################################################
+
+from typing import Any
+
+import warp as wp
+
+# Backward kernels are written out; Warp's adjoints are never generated.
+wp.set_module_options({"enable_backward": False})
+
+DROPPED = wp.constant(-1)
+
+
+@wp.kernel
+def frustum_points(
+    us: wp.array[float],
+    vs: wp.array[float],
+    ds: wp.array[float],
+    undo_img_rot: wp.array[wp.mat33],
+    img_trans: wp.array[wp.vec3],
+    to_lidar_rot: wp.array[wp.mat33],
+    to_lidar_trans: wp.array[wp.vec3],
+    # outputs
+    geometry: wp.array4d[float],
+):
+    """geometry[cam, d, v * fW + u] = the frustum point (u, v, d) of camera cam in the LiDAR frame.
+
+    Per camera: undo the image augmentation (translation, then the inverse of its
+    rotation), scale (u, v) by depth, then apply to_lidar = lidar_aug * cam2lidar * K^-1.
+    """
+    cam, d, hw = wp.tid()
+    fw = us.shape[0]
+    p = wp.vec3(us[hw % fw], vs[hw / fw], ds[d]) - img_trans[cam]
+    p = undo_img_rot[cam] @ p
+    p = wp.vec3(p[0] * p[2], p[1] * p[2], p[2])
+    q = to_lidar_rot[cam] @ p + to_lidar_trans[cam]
+    geometry[cam, d, hw, 0] = q[0]
+    geometry[cam, d, hw, 1] = q[1]
+    geometry[cam, d, hw, 2] = q[2]
+
+
+@wp.func
+def cell_index(value: float, lo: float, size: float, count: int, truncate: int) -> int:
+    """Cell of value along one axis, or DROPPED; truncate=1 reproduces BEVFusion's .long()."""
+    f = (value - lo) / size
+    if truncate == 1:
+        f = wp.trunc(f)
+    else:
+        f = wp.floor(f)
+    if f >= 0.0 and f < float(count):
+        return int(f)
+    return DROPPED
+
+
+@wp.kernel
+def frustum_cells(
+    geometry: wp.array2d[float],
+    lo: wp.vec3,
+    size: wp.vec3,
+    grid: wp.vec3i,
+    points_per_sample: int,
+    truncate: int,
+    # outputs
+    cell: wp.array[wp.int32],
+    kept: wp.array[wp.int32],
+):
+    """BEV cell b * (Z * X * Y) + (z * X + x) * Y + y of each frustum point (rows = x, columns = y), or -1."""
+    tid = wp.tid()
+    x = cell_index(geometry[tid, 0], lo[0], size[0], grid[0], truncate)
+    y = cell_index(geometry[tid, 1], lo[1], size[1], grid[1], truncate)
+    z = cell_index(geometry[tid, 2], lo[2], size[2], grid[2], truncate)
+    c = int(DROPPED)
+    k = 0
+    if x != DROPPED and y != DROPPED and z != DROPPED:
+        b = tid / points_per_sample
+        c = ((b * grid[2] + z) * grid[0] + x) * grid[1] + y
+        k = 1
+    cell[tid] = c
+    kept[tid] = k
+
+
+@wp.kernel
+def compact_frustum_points(
+    cell: wp.array[wp.int32],
+    kept: wp.array[wp.int32],
+    kept_rank: wp.array[wp.int32],
+    depth_bins: int,
+    pixels: int,
+    # outputs
+    sort_keys: wp.array[wp.int32],
+    ranks_depth: wp.array[wp.int32],
+    ranks_feat: wp.array[wp.int32],
+):
+    """Kept frustum point r (inclusive scan of kept, minus one) in input order; ranks_feat = (b, n, h, w) pixel."""
+    tid = wp.tid()
+    if kept[tid] == 1:
+        r = kept_rank[tid] - 1
+        sort_keys[r] = cell[tid]
+        ranks_depth[r] = tid
+        cam = tid / (depth_bins * pixels)
+        ranks_feat[r] = cam * pixels + tid % pixels
+
+
+@wp.kernel
+def gather_by_order(
+    order: wp.array[wp.int32],
+    source: wp.array[wp.int32],
+    # outputs
+    dest: wp.array[wp.int32],
+):
+    tid = wp.tid()
+    dest[tid] = source[order[tid]]
+
+
+@wp.kernel
+def mark_runs(
+    sorted_keys: wp.array[wp.int32],
+    # outputs
+    heads: wp.array[wp.int32],
+):
+    tid = wp.tid()
+    h = 0
+    if tid == 0 or sorted_keys[tid - 1] != sorted_keys[tid]:
+        h = 1
+    heads[tid] = h
+
+
+@wp.kernel
+def run_bounds(
+    heads: wp.array[wp.int32],
+    run_id: wp.array[wp.int32],
+    count: int,
+    # outputs
+    run_start: wp.array[wp.int32],
+    run_length: wp.array[wp.int32],
+):
+    """Start and length of each run of equal sorted keys (run_id = inclusive scan of heads)."""
+    tid = wp.tid()
+    r = run_id[tid] - 1
+    if heads[tid] == 1:
+        run_start[r] = tid
+    if tid == count - 1 or heads[tid + 1] == 1:
+        run_length[r] = tid + 1 - run_start[r]
+
+
+@wp.func
+def split_offset(index: int, inner: int, channels: int) -> int:
+    """Flat offset of channel 0 of item index in a [outer, channels, inner] layout."""
+    return (index / inner) * channels * inner + index % inner
+
+
+@wp.kernel
+def bev_pool_forward(
+    depth: wp.array[Any],
+    feats: wp.array[Any],
+    feat_inner: int,
+    ranks_depth: wp.array[wp.int32],
+    ranks_feat: wp.array[wp.int32],
+    interval_start: wp.array[wp.int32],
+    interval_length: wp.array[wp.int32],
+    interval_cell: wp.array[wp.int32],
+    channels: int,
+    out_inner: int,
+    # outputs
+    out: wp.array[Any],
+):
+    """out[cell, c] = sum over the cell's points of depth * feats[pixel, c], one thread per (interval, c).
+
+    feats and out are flat [outer, channels, inner] buffers: inner = pixels of a camera
+    (channels-first feats) or 1 (channels-last); inner = X * Y for the (B, Z*C, X, Y) BEV.
+    """
+    i, c = wp.tid()
+    start = interval_start[i]
+    acc = out.dtype(0.0)
+    for k in range(start, start + interval_length[i]):
+        acc += depth[ranks_depth[k]] * feats[split_offset(ranks_feat[k], feat_inner, channels) + c * feat_inner]
+    out[split_offset(interval_cell[i], out_inner, channels) + c * out_inner] = acc
+
+
+@wp.kernel
+def bev_pool_backward_depth(
+    grad_out: wp.array[Any],
+    feats: wp.array[Any],
+    feat_inner: int,
+    ranks_depth: wp.array[wp.int32],
+    ranks_feat: wp.array[wp.int32],
+    ranks_bev: wp.array[wp.int32],
+    channels: int,
+    out_inner: int,
+    # outputs
+    grad_depth: wp.array[Any],
+):
+    """d depth of each kept point = sum_c grad_out[cell, c] * feats[pixel, c] (each depth entry has one point)."""
+    k = wp.tid()
+    fo = split_offset(ranks_feat[k], feat_inner, channels)
+    oo = split_offset(ranks_bev[k], out_inner, channels)
+    acc = grad_depth.dtype(0.0)
+    for c in range(channels):
+        acc += grad_out[oo + c * out_inner] * feats[fo + c * feat_inner]
+    grad_depth[ranks_depth[k]] = acc
+
+
+@wp.kernel
+def bev_pool_backward_feats(
+    grad_out: wp.array[Any],
+    depth: wp.array[Any],
+    ranks_depth: wp.array[wp.int32],
+    ranks_bev: wp.array[wp.int32],
+    feat_order: wp.array[wp.int32],
+    feat_start: wp.array[wp.int32],
+    feat_length: wp.array[wp.int32],
+    feat_pixel: wp.array[wp.int32],
+    feat_inner: int,
+    channels: int,
+    out_inner: int,
+    # outputs
+    grad_feats: wp.array[Any],
+):
+    """d feats[pixel, c] = sum over the pixel's kept points of grad_out[cell, c] * depth, one thread per (pixel run, c).
+
+    feat_order lists the kept points grouped by pixel (a stable sort by ranks_feat), so
+    the sum order is fixed: no atomics, bit-identical gradients run to run.
+    """
+    j, c = wp.tid()
+    start = feat_start[j]
+    acc = grad_feats.dtype(0.0)
+    for t in range(start, start + feat_length[j]):
+        k = feat_order[t]
+        acc += grad_out[split_offset(ranks_bev[k], out_inner, channels) + c * out_inner] * depth[ranks_depth[k]]
+    grad_feats[split_offset(feat_pixel[j], feat_inner, channels) + c * feat_inner] = acc
+
+
+@wp.kernel
+def project_points_nearest(
+    points: wp.array2d[float],
+    sample: wp.array[wp.int32],
+    cameras: int,
+    undo_lidar_rot: wp.array[wp.mat33],
+    lidar_trans: wp.array[wp.vec3],
+    lidar2image: wp.array[wp.mat44],
+    img_aug: wp.array[wp.mat44],
+    height: int,
+    width: int,
+    # outputs
+    depth: wp.array2d[float],
+):
+    """Keep the nearest point per pixel: depth starts at +inf and takes an atomic min (order-independent)."""
+    i, n = wp.tid()
+    b = sample[i]
+    p = undo_lidar_rot[b] @ (wp.vec3(points[i, 0], points[i, 1], points[i, 2]) - lidar_trans[b])
+    m = lidar2image[b * cameras + n]
+    q = wp.vec3(
+        m[0, 0] * p[0] + m[0, 1] * p[1] + m[0, 2] * p[2] + m[0, 3],
+        m[1, 0] * p[0] + m[1, 1] * p[1] + m[1, 2] * p[2] + m[1, 3],
+        m[2, 0] * p[0] + m[2, 1] * p[1] + m[2, 2] * p[2] + m[2, 3],
+    )
+    dist = q[2]
+    z = wp.clamp(q[2], 1e-5, 1e5)
+    q = wp.vec3(q[0] / z, q[1] / z, z)
+    a = img_aug[b * cameras + n]
+    col = a[0, 0] * q[0] + a[0, 1] * q[1] + a[0, 2] * q[2] + a[0, 3]
+    row = a[1, 0] * q[0] + a[1, 1] * q[1] + a[1, 2] * q[2] + a[1, 3]
+    if dist > 0.0 and row >= 0.0 and row < float(height) and col >= 0.0 and col < float(width):
+        wp.atomic_min(depth, b * cameras + n, int(row) * width + int(col), dist)
+
+
+@wp.kernel
+def clear_empty_pixels(
+    # outputs
+    depth: wp.array2d[float],
+):
+    cam, px = wp.tid()
+    if depth[cam, px] == wp.inf:
+        depth[cam, px] = 0.0
+
+
+# Typed instances of the generic kernels, created before any launch (one module build).
+FLOAT_TYPES = (wp.float32, wp.float64)
+BEV_POOL_FORWARD = {
+    t: wp.overload(bev_pool_forward, {"depth": wp.array[t], "feats": wp.array[t], "out": wp.array[t]})
+    for t in FLOAT_TYPES
+}
+BEV_POOL_BACKWARD_DEPTH = {
+    t: wp.overload(
+        bev_pool_backward_depth, {"grad_out": wp.array[t], "feats": wp.array[t], "grad_depth": wp.array[t]}
+    )
+    for t in FLOAT_TYPES
+}
+BEV_POOL_BACKWARD_FEATS = {
+    t: wp.overload(
+        bev_pool_backward_feats, {"grad_out": wp.array[t], "depth": wp.array[t], "grad_feats": wp.array[t]}
+    )
+    for t in FLOAT_TYPES
+}

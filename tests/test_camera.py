@@ -1,0 +1,250 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from attbev_warp.data import infos, sample
+from attbev_warp.ops import camera
+from attbev_warp.testing import real_frame_points, real_rig
+
+SMALL = dict(image_size=(128, 352), feature_size=(8, 22), dbound=(1.0, 30.0, 2.0))
+BOUNDS = dict(xbound=(-20.0, 20.0, 1.0), ybound=(-20.0, 20.0, 1.0), zbound=(-10.0, 10.0, 20.0))
+
+
+def random_rig(b, n, dtype=torch.float64, seed=0):
+    """B samples of N cameras on a ring, looking outwards, with image and LiDAR augmentations."""
+    gen = torch.Generator().manual_seed(seed)
+    c2l = torch.eye(4, dtype=dtype).repeat(b, n, 1, 1)
+    for i in range(b):
+        for j in range(n):
+            a = 2 * math.pi * j / n + float(torch.rand((), generator=gen)) * 0.3
+            c2l[i, j, :3, :3] = torch.tensor(
+                [[math.sin(a), 0, math.cos(a)], [-math.cos(a), 0, math.sin(a)], [0, -1, 0]], dtype=dtype)
+            c2l[i, j, :3, 3] = torch.rand(3, generator=gen, dtype=dtype) + torch.tensor([0, 0, 1.0], dtype=dtype)
+    k = torch.tensor([[300.0, 0, 176], [0, 300, 64], [0, 0, 1]], dtype=dtype).repeat(b, n, 1, 1)
+    img_aug = torch.eye(4, dtype=dtype).repeat(b, n, 1, 1)
+    img_aug[..., 0, 0] = img_aug[..., 1, 1] = 0.5
+    img_aug[..., 0, 3], img_aug[..., 1, 3] = -8.0, -4.0
+    img_aug[:, 1:, :2, :2] = torch.tensor([[0.0, -0.5], [0.5, 0.0]], dtype=dtype)  # a rotated camera too
+    lidar_aug = torch.eye(4, dtype=dtype).repeat(b, 1, 1)
+    lidar_aug[-1, :3, :3] = torch.tensor([[0.8, -0.6, 0], [0.6, 0.8, 0], [0, 0, 1]], dtype=dtype) * 1.05
+    lidar_aug[-1, :3, 3] = torch.tensor([1.0, -2.0, 0.3], dtype=dtype)
+    return c2l, k, img_aug, lidar_aug
+
+
+def pool_inputs(geometry, c=4, dtype=torch.float64, device="cpu", seed=1):
+    b, n, d, fh, fw, _ = geometry.shape
+    gen = torch.Generator().manual_seed(seed)
+    depth = torch.rand((b, n, d, fh, fw), generator=gen, dtype=dtype).to(device)
+    feats = torch.randn((b, n, c, fh, fw), generator=gen, dtype=dtype).to(device)
+    return depth, feats
+
+
+@pytest.mark.parametrize("b, n", [(1, 1), (2, 3)])
+def test_frustum_geometry_matches_reference(device, b, n):
+    rig = [t.to(device) for t in random_rig(b, n)]
+    got = camera.frustum_geometry(*rig, **SMALL)
+    want = camera.frustum_geometry_reference(*rig, **SMALL)
+    assert got.shape == (b, n, 15, 8, 22, 3) and got.dtype == torch.float32
+    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=2e-4)
+    # 3x3 intrinsics are accepted as well as 4x4.
+    torch.testing.assert_close(camera.frustum_geometry(rig[0], rig[1][..., :3, :3], *rig[2:], **SMALL), got)
+
+
+def test_frustum_values_are_bevfusions():
+    us, vs, ds = camera.frustum_values((256, 704), (32, 88), (1.0, 60.0, 0.5))
+    assert len(ds) == 118 and ds[0] == 1.0 and ds[-1] == 59.5
+    assert us[0] == 0 and us[-1] == 703 and vs[-1] == 255 and abs(float(us[1]) - 703 / 87) < 1e-4
+
+
+@pytest.mark.parametrize("exact", [False, True])
+@pytest.mark.parametrize("b, n", [(1, 2), (2, 3)])
+def test_bev_pool_matches_lifted_reference(device, b, n, exact):
+    rig = random_rig(b, n)
+    geometry = camera.frustum_geometry_reference(*rig, **SMALL).to(device)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS, exact_bevfusion=exact)
+    depth, feats = pool_inputs(geometry, device=device)
+    got = camera.bev_pool(depth, feats, plan)
+    want = camera.bev_pool_reference(depth, feats, geometry, **BOUNDS, exact_bevfusion=exact)
+    assert got.shape == (b, 4, 40, 40)
+    torch.testing.assert_close(got, want)
+    # Some frustum points fall outside the grid, some inside: the case is not trivial.
+    assert 0 < plan.ranks_depth.shape[0] < depth.numel()
+
+
+def test_bev_pool_z_layout_and_channels_last(device):
+    rig = random_rig(1, 2)
+    geometry = camera.frustum_geometry_reference(*rig, **SMALL).to(device)
+    bounds = dict(BOUNDS, zbound=(-6.0, 6.0, 4.0))  # Z = 3: channel = z * C + c
+    plan = camera.bev_pool_plan(geometry, **bounds)
+    depth, feats = pool_inputs(geometry, c=5, device=device)
+    want = camera.bev_pool_reference(depth, feats, geometry, **bounds)
+    assert want.shape == (1, 15, 40, 40)
+    torch.testing.assert_close(camera.bev_pool(depth, feats, plan), want)
+    channels_last = feats.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+    torch.testing.assert_close(camera.bev_pool(depth, channels_last, plan), want)
+    torch.testing.assert_close(camera.bev_pool(depth, feats[:, :, ::2], plan), want[:, [c for z in range(3) for c in range(z * 5, z * 5 + 5, 2)]])
+
+
+def test_bevfusion_truncation_quirk():
+    """.long() truncates toward zero: a point just below the lower bound lands in cell 0 only when exact."""
+    geometry = torch.tensor([-20.5, 0.2, 0.0]).view(1, 1, 1, 1, 1, 3)
+    assert camera.bev_pool_plan(geometry, **BOUNDS).ranks_depth.numel() == 0
+    exact = camera.bev_pool_plan(geometry, **BOUNDS, exact_bevfusion=True)
+    assert exact.ranks_bev.tolist() == [0 * 40 + 20]
+
+
+def test_bev_pool_gradcheck(device):
+    rig = random_rig(2, 2, seed=3)
+    geometry = camera.frustum_geometry_reference(*rig, image_size=(32, 64), feature_size=(3, 5), dbound=(1.0, 25.0, 4.0))
+    bounds = dict(xbound=(-20.0, 20.0, 8.0), ybound=(-20.0, 20.0, 8.0), zbound=(-10.0, 10.0, 20.0))
+    plan = camera.bev_pool_plan(geometry.to(device), **bounds)
+    depth, feats = pool_inputs(geometry, c=3, device=device)
+    depth.requires_grad_(True)
+    feats.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda d, f: camera.bev_pool(d, f, plan), (depth, feats))
+
+
+def test_bev_pool_backward_matches_reference_and_is_deterministic(device):
+    rig = random_rig(1, 3, seed=4)
+    geometry = camera.frustum_geometry_reference(*rig, **SMALL).to(device)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    depth, feats = pool_inputs(geometry, c=6, dtype=torch.float32, device=device)
+    depth.requires_grad_(True)
+    feats.requires_grad_(True)
+    grads = []
+    for _ in range(2):
+        out = camera.bev_pool(depth, feats, plan)
+        grads.append(torch.autograd.grad(out, (depth, feats), torch.ones_like(out) * 0.5))
+    assert all(torch.equal(a, b) for a, b in zip(*grads))
+    ref = camera.bev_pool_reference(depth, feats, geometry, **BOUNDS)
+    want = torch.autograd.grad(ref, (depth, feats), torch.ones_like(ref) * 0.5)
+    for g, w in zip(grads[0], want):
+        torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
+
+
+def test_all_points_out_of_range_and_non_finite(device):
+    geometry = torch.full((1, 1, 2, 2, 2, 3), 500.0, device=device)
+    geometry[0, 0, 0, 0, 0] = torch.tensor([math.nan, 0.0, 0.0])
+    geometry[0, 0, 0, 0, 1] = torch.tensor([0.0, math.inf, 0.0])
+    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    assert plan.ranks_depth.numel() == 0 and plan.interval_starts.numel() == 0
+    depth, feats = pool_inputs(geometry, c=2, device=device)
+    assert not camera.bev_pool(depth, feats, plan).any()
+
+
+def test_bev_pool_bad_input(device):
+    rig = random_rig(1, 2)
+    geometry = camera.frustum_geometry_reference(*rig, **SMALL).to(device)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    depth, feats = pool_inputs(geometry, device=device)
+    with pytest.raises(ValueError, match="depth must be"):
+        camera.bev_pool(depth[:, :, :-1], feats, plan)
+    with pytest.raises(ValueError, match="feats must be"):
+        camera.bev_pool(depth, feats[..., :-1], plan)
+    with pytest.raises(TypeError, match="plan must be a BEVPoolPlan"):
+        camera.bev_pool(depth, feats, tuple(plan))
+    with pytest.raises(ValueError, match="plan is on"):
+        camera.bev_pool(depth, feats, plan.to("meta"))
+    with pytest.raises(ValueError, match="xbound"):
+        camera.bev_pool_plan(geometry, xbound=(5, -5, 1))
+    with pytest.raises(ValueError, match="geometry must be"):
+        camera.bev_pool_plan(geometry[..., :2])
+    with pytest.raises(ValueError, match="img_aug must have shape"):
+        camera.frustum_geometry(*rig[:2], rig[2][:, :1], rig[3])
+
+
+def test_plan_moves_between_devices(device):
+    geometry = camera.frustum_geometry_reference(*random_rig(1, 1), **SMALL)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    moved = plan.to(device)
+    assert moved.device.type == device.type and all(torch.equal(a.cpu(), b) for a, b in zip(moved[:10], plan[:10]))
+    assert moved.bev_shape == plan.bev_shape == (1, 1, 40, 40)
+
+
+def test_points_to_depth_matches_reference(device):
+    rig = [t.float().to(device) for t in random_rig(2, 3)]
+    k4 = torch.eye(4, device=device).repeat(2, 3, 1, 1)
+    k4[..., :3, :3] = rig[1]
+    lidar2image = k4 @ torch.linalg.inv(rig[0])
+    gen = torch.Generator().manual_seed(5)
+    points = [(torch.randn(3000, 5, generator=gen) * 8).to(device), (torch.randn(500, 4, generator=gen) * 8).to(device)]
+    before = [p.clone() for p in points]
+    got = camera.points_to_depth(points, lidar2image, rig[2], rig[3], (128, 352))
+    want = camera.points_to_depth_reference(points, lidar2image, rig[2], rig[3], (128, 352))
+    assert got.shape == (2, 3, 1, 128, 352)
+    torch.testing.assert_close(got, want)
+    assert int((got > 0).sum()) > 100 and (got >= 0).all()
+    assert all(torch.equal(a, b) for a, b in zip(points, before))
+    empty = camera.points_to_depth([points[0][:0], points[1][:0]], lidar2image, rig[2], rig[3], (128, 352))
+    assert not empty.any()
+
+
+def test_points_to_depth_nearest_wins():
+    lidar2image = torch.eye(4).view(1, 1, 4, 4)  # camera frame = LiDAR frame, unit intrinsics
+    pts = torch.tensor([[2.0, 2.0, 4.0], [1.0, 1.0, 2.0], [3.0, 3.0, 6.0], [1.0, 1.0, -2.0]])
+    depth = camera.points_to_depth([pts], lidar2image, torch.eye(4).view(1, 1, 4, 4), torch.eye(4).view(1, 4, 4), (4, 4))
+    assert depth[0, 0, 0, 0, 0] == 2.0 and int((depth > 0).sum()) == 1  # behind the camera: dropped
+
+
+def test_real_frame_depth_map_and_gt_centres(device):
+    """On the bundled frame's real calibration: 3-5k points per camera, and GT centres hit center_2d."""
+    rig = real_rig(device)
+    points = [real_frame_points(device)]
+    full_res = torch.eye(4, device=device).expand(1, 6, 4, 4)  # the 1600 x 900 images, no augmentation
+    depth = camera.points_to_depth(points, rig["lidar2image"], full_res, rig["lidar_aug"], (900, 1600))
+    per_camera = (depth > 0).flatten(2).sum(2)[0]
+    assert ((per_camera >= 3000) & (per_camera <= 5000)).all(), per_camera.tolist()
+    # BEVFusion's test crop (resize 0.48, 704 x 256, top rows cut) keeps fewer: 2.4k to 4k here.
+    cropped = camera.points_to_depth(points, rig["lidar2image"], rig["img_aug"], rig["lidar_aug"])
+    per_camera = (cropped > 0).flatten(2).sum(2)[0]
+    assert ((per_camera >= 2000) & (per_camera <= 4500)).all(), per_camera.tolist()
+    torch.testing.assert_close(cropped, camera.points_to_depth_reference(points, rig["lidar2image"], rig["img_aug"], rig["lidar_aug"]))
+    info = infos.load_info_pkl(sample.INFO_FILE)["data_list"][0]
+    lidar2image = rig["lidar2image"][0].double().cpu()
+    checked = 0
+    for n, cam in enumerate(sample.CAMERAS):
+        lidar2cam = torch.tensor(np.asarray(info["images"][cam]["lidar2cam"]), dtype=torch.float64)
+        for inst in info["cam_instances"][cam]:
+            # center_2d is the image of the box centre (x, y, z) of bbox_3d in the camera frame.
+            centre_cam = torch.tensor([*inst["bbox_3d"][:3], 1.0], dtype=torch.float64)
+            centre_lidar = torch.linalg.inv(lidar2cam) @ centre_cam
+            q = lidar2image[n] @ centre_lidar
+            uv = q[:2] / q[2]
+            assert torch.allclose(uv, torch.tensor(inst["center_2d"], dtype=torch.float64), atol=0.5), (cam, uv)
+            checked += 1
+    assert checked >= 10
+
+
+def test_opcheck(device):
+    rig = [t.float().to(device) for t in random_rig(1, 2)]
+    args = camera._frustum_transforms(*rig)
+    us, vs, ds = camera.frustum_values(SMALL["image_size"], SMALL["feature_size"], SMALL["dbound"], device)
+    torch.library.opcheck(torch.ops.attbev.frustum_geometry, (us, vs, ds, *args))
+    geometry = camera.frustum_geometry(*rig, **SMALL)
+    lo, size, counts = camera._bev_grid(BOUNDS["xbound"], BOUNDS["ybound"], BOUNDS["zbound"])
+    torch.library.opcheck(torch.ops.attbev.bev_pool_plan, (geometry, lo, size, counts, False))
+    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    depth, feats = pool_inputs(geometry, dtype=torch.float32, device=device)
+    depth.requires_grad_(True)
+    feats.requires_grad_(True)
+    torch.library.opcheck(
+        torch.ops.attbev.bev_pool,
+        (depth, feats, 8 * 22, *plan[:10], list(plan.bev_shape), 40 * 40),
+    )
+
+
+def test_compile_fullgraph_camera_family():
+    rig = [t.float() for t in random_rig(1, 2)]
+    geometry = camera.frustum_geometry(*rig, **SMALL)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    depth, feats = pool_inputs(geometry, dtype=torch.float32)
+
+    def view_transform(d, f):
+        return camera.bev_pool(d.softmax(2), f, plan).relu()
+
+    compiled = torch.compile(view_transform, fullgraph=True)
+    torch.testing.assert_close(compiled(depth, feats), view_transform(depth, feats))
+    geo = torch.compile(lambda *r: camera.frustum_geometry(*r, **SMALL), fullgraph=True)
+    torch.testing.assert_close(geo(*rig), geometry)

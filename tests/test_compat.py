@@ -88,3 +88,63 @@ def test_dynamic_scatter_bad_input():
         mmcv.dynamic_scatter(torch.zeros(4, 2), torch.zeros(3, 3, dtype=torch.int32))
     with pytest.raises(TypeError, match="coors must have dtype"):
         mmcv.dynamic_scatter(torch.zeros(4, 2), torch.zeros(4, 3))
+
+
+def test_bevfusion_bev_pool_matches_mmdet3d_semantics(device):
+    from attbev_warp.compat.bevfusion import bev_pool
+
+    gen = torch.Generator().manual_seed(7)
+    n, c, b, d, h, w = 5000, 6, 2, 3, 20, 30
+    feats = torch.randn((n, c), generator=gen, dtype=torch.float64).to(device).requires_grad_(True)
+    coords = torch.stack([torch.randint(0, h, (n,), generator=gen), torch.randint(0, w, (n,), generator=gen),
+                          torch.randint(0, d, (n,), generator=gen), torch.randint(0, b, (n,), generator=gen)], 1).to(device)
+    out = bev_pool(feats, coords, b, d, h, w)
+    want = torch.zeros((b, d, h, w, c), dtype=feats.dtype, device=device)
+    want.index_put_((coords[:, 3], coords[:, 2], coords[:, 0], coords[:, 1]), feats.detach(), accumulate=True)
+    assert out.shape == (b, c, d, h, w)
+    torch.testing.assert_close(out, want.permute(0, 4, 1, 2, 3))
+    out.square().sum().backward()
+    cell = out.detach().permute(0, 2, 3, 4, 1)[coords[:, 3], coords[:, 2], coords[:, 0], coords[:, 1]]
+    torch.testing.assert_close(feats.grad, 2 * cell)
+
+
+def test_bevdet_bev_pool_v2_matches_reference(device):
+    from attbev_warp.compat.bevdet import bev_pool_v2
+    from attbev_warp.ops import camera
+
+    from test_camera import BOUNDS, SMALL, pool_inputs, random_rig
+
+    geometry = camera.frustum_geometry_reference(*random_rig(2, 2), **SMALL).to(device)
+    b, n, d, fh, fw, _ = geometry.shape
+    depth, feats = pool_inputs(geometry, c=5, device=device)
+    feat = feats.permute(0, 1, 3, 4, 2).contiguous()  # BEVDet keeps [B, N, fH, fW, C]
+    # BEVDet's voxel_pooling_prepare_v2, with its (B, Z, Y, X) grid.
+    lo, size = torch.tensor([-20.0, -20.0, -10.0], device=device), torch.tensor([1.0, 1.0, 20.0], device=device)
+    cell = ((geometry.reshape(-1, 3) - lo) / size).floor().long()
+    gx, gy, gz = 40, 40, 1
+    ranks_depth = torch.arange(depth.numel(), device=device)
+    ranks_feat = (torch.arange(b * n, device=device)[:, None, None] * fh * fw
+                  + torch.arange(fh * fw, device=device)[None, None, :]).expand(b * n, d, fh * fw).reshape(-1)
+    batch = torch.arange(b, device=device).repeat_interleave(n * d * fh * fw)
+    kept = ((cell >= 0) & (cell < torch.tensor([gx, gy, gz], device=device))).all(1)
+    ranks_bev = ((batch * gz + cell[:, 2]) * gy + cell[:, 1]) * gx + cell[:, 0]
+    ranks_depth, ranks_feat, ranks_bev = ranks_depth[kept], ranks_feat[kept], ranks_bev[kept]
+    order = ranks_bev.argsort()
+    ranks_depth, ranks_feat, ranks_bev = ranks_depth[order], ranks_feat[order], ranks_bev[order]
+    heads = torch.ones_like(ranks_bev, dtype=torch.bool)
+    heads[1:] = ranks_bev[1:] != ranks_bev[:-1]
+    starts = heads.nonzero().squeeze(1)
+    lengths = torch.diff(starts, append=torch.tensor([len(ranks_bev)], device=device))
+    depth.requires_grad_(True)
+    feat.requires_grad_(True)
+    out = bev_pool_v2(depth, feat, ranks_depth.int(), ranks_feat.int(), ranks_bev.int(), (b, gz, gy, gx, 5),
+                      starts.int(), lengths.int())
+    ref_xy = camera.bev_pool_reference(depth, feat.permute(0, 1, 4, 2, 3), geometry, **BOUNDS)  # [B, C, X, Y]
+    want = ref_xy.view(b, 1, 5, gx, gy).permute(0, 2, 1, 4, 3)  # -> [B, C, Z, Y, X]
+    assert out.shape == (b, 5, 1, gy, gx)
+    torch.testing.assert_close(out, want)
+    g = torch.randn_like(out)
+    got_grads = torch.autograd.grad(out, (depth, feat), g)
+    want_grads = torch.autograd.grad(want, (depth, feat), g)
+    for a, w in zip(got_grads, want_grads):
+        torch.testing.assert_close(a, w)

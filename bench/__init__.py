@@ -3,6 +3,6 @@
 Run them all with ``attbev bench ops [--device cuda]``; results are kept in bench/RESULTS.md.
 """
 
-from attbev_warp.bench import voxel
+from attbev_warp.bench import camera, voxel
 
-FAMILIES = {"voxel": voxel.cases}
+FAMILIES = {"voxel": voxel.cases, "camera": camera.cases}

@@ -181,6 +181,21 @@ def test_points_to_depth_matches_reference(device):
     assert not empty.any()
 
 
+def test_points_to_depth_bad_input():
+    eye4 = torch.eye(4).expand(1, 2, 4, 4)
+    pts = [torch.zeros(5, 3)]
+    with pytest.raises(TypeError, match="sequence of B tensors"):
+        camera.points_to_depth(pts[0], eye4, eye4, torch.eye(4)[None])
+    with pytest.raises(ValueError, match="B = 1 clouds"):
+        camera.points_to_depth(pts * 2, eye4, eye4, torch.eye(4)[None])
+    with pytest.raises(ValueError, match="img_aug must have shape"):
+        camera.points_to_depth(pts, eye4, eye4[:, :1], torch.eye(4)[None])
+    with pytest.raises(ValueError, match="C >= 3"):
+        camera.points_to_depth([torch.zeros(5, 2)], eye4, eye4, torch.eye(4)[None])
+    with pytest.raises(TypeError, match="points\\[0\\] must have dtype"):
+        camera.points_to_depth([torch.zeros(5, 3, dtype=torch.int64)], eye4, eye4, torch.eye(4)[None])
+
+
 def test_points_to_depth_nearest_wins():
     lidar2image = torch.eye(4).view(1, 1, 4, 4)  # camera frame = LiDAR frame, unit intrinsics
     pts = torch.tensor([[2.0, 2.0, 4.0], [1.0, 1.0, 2.0], [3.0, 3.0, 6.0], [1.0, 1.0, -2.0]])
@@ -232,6 +247,19 @@ def test_opcheck(device):
     torch.library.opcheck(
         torch.ops.attbev.bev_pool,
         (depth, feats, 8 * 22, *plan[:10], list(plan.bev_shape), 40 * 40),
+    )
+    out = camera.bev_pool(depth, feats, plan)
+    torch.library.opcheck(
+        torch.ops.attbev.bev_pool_backward,
+        (torch.randn_like(out), depth.detach(), feats.detach(), 8 * 22, *plan[:3], *plan[6:10], 40 * 40),
+    )
+    xyz = torch.randn(200, 3, device=device) * 10
+    sample = torch.zeros(200, dtype=torch.int32, device=device)
+    eye = torch.eye(4, device=device)
+    torch.library.opcheck(
+        torch.ops.attbev.points_to_depth,
+        (xyz, sample, eye[None, :3, :3].contiguous(), torch.zeros(1, 3, device=device), eye.expand(2, 4, 4).contiguous(),
+         eye.expand(2, 4, 4).contiguous(), 2, 16, 16),
     )
 
 

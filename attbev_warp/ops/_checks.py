@@ -49,7 +49,7 @@ class Grid(NamedTuple):
 
 def grid(voxel_size: Sequence[float], point_cloud_range: Sequence[float]) -> Grid:
     """Validate the geometry; grid = round((max - min) / size) computed in float32, as mmcv does."""
-    return _grid(_floats("voxel_size", voxel_size, 3), _floats("point_cloud_range", point_cloud_range, 6))
+    return _grid(floats("voxel_size", voxel_size, 3), floats("point_cloud_range", point_cloud_range, 6))
 
 
 @functools.lru_cache(maxsize=64)  # a detector asks for the same few geometries on every call
@@ -79,7 +79,7 @@ def packable(g: Grid, batch_size: int) -> None:
         )
 
 
-def _floats(name: str, seq, n: int) -> tuple[float, ...]:
+def floats(name: str, seq, n: int) -> tuple[float, ...]:
     if isinstance(seq, torch.Tensor):
         seq = seq.tolist()
     try:

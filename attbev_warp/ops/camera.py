@@ -227,7 +227,7 @@ def bev_pool_plan(
 def _bev_grid(xbound, ybound, zbound) -> tuple[List[float], List[float], List[int]]:
     lo, size, counts = [], [], []
     for name, bound in (("xbound", xbound), ("ybound", ybound), ("zbound", zbound)):
-        vals = _checks._floats(name, bound, 3)
+        vals = _checks.floats(name, bound, 3)
         if not (vals[2] > 0 and vals[1] > vals[0]):
             raise ValueError(f"{name} must be (lo, hi, size) with hi > lo and size > 0, got {list(vals)}")
         lo.append(vals[0])

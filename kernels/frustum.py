@@ -144,15 +144,19 @@ def run_bounds(
     count: int,
     # outputs
     run_start: wp.array[wp.int32],
-    run_length: wp.array[wp.int32],
+    run_end: wp.array[wp.int32],
 ):
-    """Start and length of each run of equal sorted keys (run_id = inclusive scan of heads)."""
+    """[start, end) of each run of equal sorted keys (run_id = inclusive scan of heads).
+
+    Each bound is written by its own thread (the run's first / last element): no
+    thread reads what another writes in this launch.
+    """
     tid = wp.tid()
     r = run_id[tid] - 1
     if heads[tid] == 1:
         run_start[r] = tid
     if tid == count - 1 or heads[tid + 1] == 1:
-        run_length[r] = tid + 1 - run_start[r]
+        run_end[r] = tid + 1
 
 
 @wp.func

@@ -245,9 +245,9 @@ def _runs(sorted_keys: Tensor, count: int, like: Tensor) -> tuple[Tensor, Tensor
     _warp.scan(heads, run_id, inclusive=True)
     runs = int(run_id[count - 1]) if count else 0
     starts = torch.empty(runs, dtype=torch.int32, device=dev)
-    lengths = torch.empty(runs, dtype=torch.int32, device=dev)
-    _warp.launch(K.run_bounds, count, [heads, run_id, count], [starts, lengths], like)
-    return starts, lengths, sorted_keys[:count][starts.long()]
+    ends = torch.empty(runs, dtype=torch.int32, device=dev)
+    _warp.launch(K.run_bounds, count, [heads, run_id, count], [starts, ends], like)
+    return starts, ends - starts, sorted_keys[:count][starts.long()]
 
 
 @torch.library.custom_op("attbev::bev_pool_plan", mutates_args=())

@@ -7,7 +7,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from attbev_warp.ops import _checks, camera
+from attbev_warp.ops import _checks, camera  # noqa: F401 - camera registers torch.ops.attbev.bev_pool
 
 
 def bev_pool_v2(

@@ -41,13 +41,16 @@ DEBUG_SCRIPT = textwrap.dedent(
     feats = torch.rand((1, 6, 3, 8, 22), device=device, requires_grad=True)
     ops.bev_pool(depth, feats, plan).sum().backward()
     ops.points_to_depth([real_frame_points(device)], rig["lidar2image"], rig["img_aug"], rig["lidar_aug"])
+    from attbev_warp.nn import CBAM
+    fmap = torch.randn(2, 24, 7, 5, device=device, requires_grad=True)
+    CBAM(24).to(device)(fmap).sum().backward()
     print("debug-ok")
     """
 )
 
 
 def test_debug_mode_kernels_stay_in_bounds(device):
-    """Every voxel and camera kernel under Warp's debug mode (bounds checks), in a subprocess: an OOB access kills it."""
+    """Every voxel, camera and CBAM kernel under Warp's debug mode (bounds checks), in a subprocess: an OOB access kills it."""
     proc = subprocess.run([sys.executable, "-c", DEBUG_SCRIPT, str(device)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     assert "debug-ok" in proc.stdout

@@ -10,6 +10,15 @@ from attbev_warp.ops.camera import (
     points_to_depth,
     points_to_depth_reference,
 )
+from attbev_warp.ops.cbam import (
+    ChannelPool,
+    cbam_apply,
+    cbam_apply_reference,
+    channel_pool,
+    channel_pool_reference,
+    spatial_pool,
+    spatial_pool_reference,
+)
 from attbev_warp.ops.scatter import dynamic_scatter, dynamic_scatter_reference
 from attbev_warp.ops.voxelize import (
     HardVoxels,
@@ -25,13 +34,20 @@ from attbev_warp.ops.voxelize import (
 
 __all__ = [
     "BEVPoolPlan",
+    "ChannelPool",
     "bev_pool",
     "bev_pool_plan",
     "bev_pool_reference",
+    "cbam_apply",
+    "cbam_apply_reference",
+    "channel_pool",
+    "channel_pool_reference",
     "frustum_geometry",
     "frustum_geometry_reference",
     "points_to_depth",
     "points_to_depth_reference",
+    "spatial_pool",
+    "spatial_pool_reference",
     "HardVoxels",
     "UniqueKeys",
     "Voxels",

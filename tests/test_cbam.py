@@ -1,0 +1,161 @@
+import math
+
+import pytest
+import torch
+
+from attbev_warp import ops
+from attbev_warp.nn import CBAM, CBAMFuser, ConvFuser, cbam_reference
+
+SHAPES = [(1, 1, 1, 1), (2, 3, 5, 7), (1, 17, 33, 20), (3, 300, 2, 3)]
+
+
+def rand(shape, device, dtype=torch.float64, seed=0):
+    return torch.randn(shape, generator=torch.Generator().manual_seed(seed), dtype=dtype).to(device)
+
+
+def scales(x, seed=1):
+    b, c, h, w = x.shape
+    return rand((b, c), x.device, x.dtype, seed).sigmoid(), rand((b, 1, h, w), x.device, x.dtype, seed + 1).sigmoid()
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_ops_match_reference(device, shape):
+    x = rand(shape, device)
+    cs, ss = scales(x)
+    for got, want in zip(ops.channel_pool(x), ops.channel_pool_reference(x)):
+        torch.testing.assert_close(got, want)
+    torch.testing.assert_close(ops.spatial_pool(x, cs), ops.spatial_pool_reference(x, cs))
+    torch.testing.assert_close(ops.spatial_pool(x), ops.spatial_pool_reference(x))
+    torch.testing.assert_close(ops.cbam_apply(x, cs, ss), ops.cbam_apply_reference(x, cs, ss))
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1, 1), (2, 3, 4, 5)])
+def test_gradcheck(device, shape):
+    x = rand(shape, device).requires_grad_(True)
+    cs, ss = (t.requires_grad_(True) for t in scales(x.detach()))
+    assert torch.autograd.gradcheck(lambda t: ops.channel_pool(t), (x,))
+    assert torch.autograd.gradcheck(lambda t, s: ops.spatial_pool(t, s), (x, cs))
+    assert torch.autograd.gradcheck(lambda t: ops.spatial_pool(t), (x,))
+    assert torch.autograd.gradcheck(lambda t, s, q: ops.cbam_apply(t, s, q), (x, cs, ss))
+
+
+def test_max_gradient_goes_to_lowest_index_on_ties(device):
+    x = torch.tensor([[[[1.0, 3.0], [3.0, 0.0]], [[2.0, 2.0], [2.0, 2.0]]]], device=device, requires_grad=True)
+    ops.channel_pool(x).max.sum().backward()
+    assert x.grad.flatten().tolist() == [0, 1, 0, 0, 1, 0, 0, 0]
+    y = torch.tensor([[[[5.0]], [[5.0]], [[1.0]]]], device=device, requires_grad=True)
+    ops.spatial_pool(y)[:, 1].sum().backward()
+    assert y.grad.flatten().tolist() == [1.0, 0.0, 0.0]  # max over channels: the first of the tied 5s
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32])
+def test_low_precision_within_tolerance(device, dtype):
+    x = rand((2, 32, 9, 11), device, dtype)
+    cs, ss = scales(x)
+    ref = x.double()
+    tol = dict(rtol=1e-2, atol=1e-2) if dtype != torch.float32 else dict(rtol=1e-5, atol=1e-5)
+    for got, want in zip(ops.channel_pool(x), ops.channel_pool_reference(ref)):
+        assert got.dtype == dtype
+        torch.testing.assert_close(got.double(), want, **tol)
+    torch.testing.assert_close(ops.spatial_pool(x, cs).double(), ops.spatial_pool_reference(ref, cs.double()), **tol)
+    torch.testing.assert_close(ops.cbam_apply(x, cs, ss).double(), ops.cbam_apply_reference(ref, cs.double(), ss.double()), **tol)
+
+
+def test_channels_last_and_non_contiguous(device):
+    x = rand((2, 6, 5, 4), device)
+    cs, ss = scales(x)
+    for view in (x.to(memory_format=torch.channels_last), x.transpose(2, 3).contiguous().transpose(2, 3)):
+        assert not view.is_contiguous()
+        torch.testing.assert_close(ops.channel_pool(view).max, ops.channel_pool_reference(x).max)
+        torch.testing.assert_close(ops.spatial_pool(view, cs), ops.spatial_pool_reference(x, cs))
+        torch.testing.assert_close(ops.cbam_apply(view, cs, ss), ops.cbam_apply_reference(x, cs, ss))
+
+
+def test_nan_propagates(device):
+    x = rand((1, 4, 3, 3), device)
+    x[0, 2, 1, 1] = math.nan
+    pooled = ops.channel_pool(x)
+    assert torch.isnan(pooled.avg[0, 2]) and torch.isnan(pooled.max[0, 2]) and not torch.isnan(pooled.max[0, 1])
+    sp = ops.spatial_pool(x)
+    assert torch.isnan(sp[0, :, 1, 1]).all() and not torch.isnan(sp[0, :, 0, 0]).any()
+
+
+def test_deterministic_bitwise(device):
+    x = rand((2, 64, 40, 40), device, torch.float32).requires_grad_(True)
+    module = CBAM(64).to(device)
+    runs = []
+    for _ in range(2):
+        x.grad = None
+        out = module(x)
+        out.square().sum().backward()
+        runs.append((out.detach().clone(), x.grad.clone()))
+    assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
+
+
+@pytest.mark.parametrize("kwargs", [{}, dict(pool=("avg",), mlp_bias=False, spatial_bn=False), dict(reduction=4, spatial_kernel=3)])
+def test_cbam_module_matches_reference(device, kwargs):
+    torch.manual_seed(0)
+    module = CBAM(48, **kwargs).to(device).double().train()
+    x = rand((2, 48, 12, 10), device).requires_grad_(True)
+    x_ref = x.detach().clone().requires_grad_(True)
+    out, want = module(x), cbam_reference(module, x_ref)
+    torch.testing.assert_close(out, want)
+    g = torch.randn_like(out)
+    params = [p for p in module.parameters()]
+    got = torch.autograd.grad(out, [x, *params], g)
+    ref = torch.autograd.grad(want, [x_ref, *params], g)
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b)
+    assert "channels=48" in repr(module)
+
+
+def test_cbam_bad_input(device):
+    x = rand((1, 4, 3, 3), device)
+    with pytest.raises(ValueError, match="x must have 4 dimensions"):
+        ops.channel_pool(x[0])
+    with pytest.raises(TypeError, match="x must have dtype"):
+        ops.spatial_pool(x.long())
+    with pytest.raises(ValueError, match="channel_scale must have shape"):
+        ops.spatial_pool(x, torch.ones(1, 3, device=device, dtype=x.dtype))
+    with pytest.raises(ValueError, match="spatial_scale must have shape"):
+        ops.cbam_apply(x, torch.ones(1, 4, device=device, dtype=x.dtype), torch.ones(1, 2, 3, 3, device=device, dtype=x.dtype))
+    with pytest.raises(ValueError, match="must be on"):
+        ops.cbam_apply(x, torch.ones(1, 4, device="meta", dtype=x.dtype), torch.ones(1, 1, 3, 3, device=device, dtype=x.dtype))
+    with pytest.raises(ValueError, match=r"x must be \[B, 8, H, W\]"):
+        CBAM(8).to(device).double()(x)
+    with pytest.raises(ValueError, match="pool must be"):
+        CBAM(8, pool=("min",))
+
+
+def test_fusers_load_bevfusion_keys():
+    conv = ConvFuser()
+    keys = {k: tuple(v.shape) for k, v in conv.state_dict().items()}
+    assert keys == {"0.weight": (256, 336, 3, 3), "1.weight": (256,), "1.bias": (256,), "1.running_mean": (256,),
+                    "1.running_var": (256,), "1.num_batches_tracked": ()}  # expected_keys.tsv: fusion_layer.*
+    fuser = CBAMFuser()
+    result = fuser.load_state_dict(conv.state_dict(), strict=False)
+    assert not result.unexpected_keys and all(k.startswith("attention.") for k in result.missing_keys)
+    assert torch.equal(fuser[0].weight, conv[0].weight)
+    cam, lidar = torch.randn(1, 80, 6, 6), torch.randn(1, 256, 6, 6)
+    fuser.eval(), conv.eval()
+    with torch.no_grad():
+        base = conv([cam, lidar])
+        out = fuser([cam, lidar])
+    assert out.shape == base.shape == (1, 256, 6, 6)
+    torch.testing.assert_close(out, cbam_reference(fuser.attention, base))
+
+
+def test_opcheck(device):
+    x = rand((2, 3, 4, 5), device).requires_grad_(True)
+    cs, ss = (t.requires_grad_(True) for t in scales(x.detach()))
+    torch.library.opcheck(torch.ops.attbev.channel_pool, (x,))
+    torch.library.opcheck(torch.ops.attbev.spatial_pool, (x, cs))
+    torch.library.opcheck(torch.ops.attbev.spatial_pool, (x, None))
+    torch.library.opcheck(torch.ops.attbev.cbam_apply, (x, cs, ss))
+
+
+def test_compile_fullgraph_cbam_family():
+    module = CBAM(16).eval()
+    x = torch.randn(2, 16, 9, 9)
+    compiled = torch.compile(module, fullgraph=True)
+    torch.testing.assert_close(compiled(x), module(x))

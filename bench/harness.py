@@ -108,13 +108,13 @@ def run(cases: list[Case], device: torch.device, iters: int, warmup: int = 3) ->
 
 
 def format_table(rows: list[dict]) -> str:
-    head = f"{'op':<28} {'size':<26} {'device':<7} {'metric':<8} {'ours us':>11} {'reference us':>13} {'ratio':>7}"
+    head = f"{'op':<32} {'size':<26} {'device':<7} {'metric':<8} {'ours us':>11} {'reference us':>13} {'ratio':>7}"
     lines = [head, "-" * len(head)]
     for r in rows:
         ref = "-" if r["reference_us"] is None else f"{r['reference_us']:.1f}"
         ratio = "-" if r["ratio"] is None else f"{r['ratio']:.2f}"
         lines.append(
-            f"{r['op']:<28} {r['size']:<26} {r['device']:<7} {r['metric']:<8} {r['ours_us']:>11.1f} {ref:>13} {ratio:>7}"
+            f"{r['op']:<32} {r['size']:<26} {r['device']:<7} {r['metric']:<8} {r['ours_us']:>11.1f} {ref:>13} {ratio:>7}"
         )
     return "\n".join(lines)
 

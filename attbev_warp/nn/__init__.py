@@ -1,5 +1,6 @@
 """Modules built from attbev_warp.ops."""
 
+from attbev_warp.nn.fuser import CBAM, CBAMFuser, ConvFuser, cbam_reference
 from attbev_warp.nn.vfe import DynamicSimpleVFE, HardSimpleVFE
 
-__all__ = ["DynamicSimpleVFE", "HardSimpleVFE"]
+__all__ = ["CBAM", "CBAMFuser", "ConvFuser", "DynamicSimpleVFE", "HardSimpleVFE", "cbam_reference"]

@@ -1,0 +1,35 @@
+"""CBAM attention benchmarks on the fused BEV map [1, 256, 180, 180] (eager and torch.compile references)."""
+
+from __future__ import annotations
+
+import torch
+
+from attbev_warp.bench.harness import Case
+from attbev_warp.nn import CBAM, cbam_reference
+
+
+def cases(device: torch.device) -> list[Case]:
+    module = CBAM(256).to(device).eval()
+    gen = torch.Generator(device=device).manual_seed(0)
+    x = torch.randn((1, 256, 180, 180), generator=gen, device=device)
+    xg = x.clone().requires_grad_(True)
+    eager = lambda t: cbam_reference(module, t)  # noqa: E731
+    compiled = torch.compile(eager)
+
+    def fwd_bwd(fn):
+        def run():
+            xg.grad = None
+            fn(xg).sum().backward()
+        return run
+
+    size = "1x256x180x180"
+    out = [
+        Case("cbam fwd fp32", size, lambda: module(x), lambda: eager(x)),
+        Case("cbam fwd fp32 (vs compiled)", size, lambda: module(x), lambda: compiled(x)),
+        Case("cbam fwd+bwd fp32", size, fwd_bwd(module), fwd_bwd(eager)),
+        Case("cbam fwd+bwd fp32 (vs compiled)", size, fwd_bwd(module), fwd_bwd(compiled)),
+    ]
+    for dtype in (torch.float16, torch.bfloat16):
+        half, xh = CBAM(256).to(device, dtype).eval(), x.to(dtype)
+        out.append(Case(f"cbam fwd {str(dtype)[6:]}", size, lambda m=half, t=xh: m(t), lambda m=half, t=xh: cbam_reference(m, t)))
+    return out

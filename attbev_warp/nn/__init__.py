@@ -1,6 +1,16 @@
 """Modules built from attbev_warp.ops."""
 
+from attbev_warp.nn.bev import SECOND, SECONDFPN
 from attbev_warp.nn.fuser import CBAM, CBAMFuser, ConvFuser, cbam_reference
 from attbev_warp.nn.vfe import DynamicSimpleVFE, HardSimpleVFE
 
-__all__ = ["CBAM", "CBAMFuser", "ConvFuser", "DynamicSimpleVFE", "HardSimpleVFE", "cbam_reference"]
+__all__ = [
+    "CBAM",
+    "CBAMFuser",
+    "ConvFuser",
+    "DynamicSimpleVFE",
+    "HardSimpleVFE",
+    "SECOND",
+    "SECONDFPN",
+    "cbam_reference",
+]

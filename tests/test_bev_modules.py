@@ -3,7 +3,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from attbev_warp.nn import SECOND, SECONDFPN, ConvFuser
+from attbev_warp import ops
+from attbev_warp.nn import SECOND, SECONDFPN, ConvFuser, DepthLSSTransform, GeneralizedLSSFPN
+from attbev_warp.testing import real_frame_points, real_rig
 
 EXPECTED = Path(__file__).parent / "data" / "expected_keys.tsv"  # the public mmdet3d BEVFusion checkpoint's keys
 
@@ -17,7 +19,10 @@ def expected(prefix: str) -> dict[str, tuple[int, ...]]:
     return keys
 
 
-@pytest.mark.parametrize("prefix, module", [("pts_backbone", SECOND), ("pts_neck", SECONDFPN), ("fusion_layer", ConvFuser)])
+@pytest.mark.parametrize("prefix, module", [
+    ("pts_backbone", SECOND), ("pts_neck", SECONDFPN), ("fusion_layer", ConvFuser), ("img_neck", GeneralizedLSSFPN),
+    ("view_transform", DepthLSSTransform),
+])
 def test_state_dict_matches_public_checkpoint(prefix, module):
     got = {k: tuple(v.shape) for k, v in module().state_dict().items()}
     assert got == expected(prefix)
@@ -34,3 +39,36 @@ def test_second_and_fpn_shapes_and_bn():
         SECOND(out_channels=(1, 2), layer_nums=(1,))
     with pytest.raises(ValueError, match="expected 2 feature maps"):
         neck(outs[:1])
+
+
+def test_fpn_shapes():
+    neck = GeneralizedLSSFPN((6, 8, 10), 4)
+    outs = neck([torch.randn(2, 6, 8, 22), torch.randn(2, 8, 4, 11), torch.randn(2, 10, 2, 6)])
+    assert [tuple(o.shape) for o in outs] == [(2, 4, 8, 22), (2, 4, 4, 11)]
+
+
+def test_depth_lss_transform_on_real_rig():
+    """The view transform on the bundled frame's calibration: shape, a plan reused per calibration,
+    and the pooled BEV equal to the lifted-frustum reference."""
+    torch.manual_seed(0)
+    kw = dict(in_channels=16, out_channels=8, image_size=(64, 176), feature_size=(8, 22), dbound=(1.0, 60.0, 4.0))
+    vt = DepthLSSTransform(**kw).eval()
+    rig = real_rig()
+    small_aug = rig["img_aug"].clone()
+    small_aug[..., :2, :] *= 0.25  # the same crop at a quarter of the resolution
+    feats = torch.randn(1, 6, 16, 8, 22)
+    args = ([real_frame_points()], rig["lidar2image"], rig["camera_intrinsics"], rig["cam2lidar"], small_aug, rig["lidar_aug"])
+    with torch.no_grad():
+        out = vt(feats, *args)
+        plan = vt._plan[1]
+        assert vt(feats, *args).shape == out.shape == (1, 8, 180, 180) and vt._plan[1] is plan
+        depth_image = ops.points_to_depth(args[0], args[1], small_aug, args[5], (64, 176))
+        assert (depth_image > 0).any()
+        d = vt.dtransform(depth_image.view(6, 1, 64, 176))
+        x = vt.depthnet(torch.cat([d, feats.view(6, 16, 8, 22)], 1))
+        depth, context = x[:, :15].softmax(1).view(1, 6, 15, 8, 22), x[:, 15:23].view(1, 6, 8, 8, 22)
+        geometry = ops.frustum_geometry(rig["cam2lidar"], rig["camera_intrinsics"], small_aug, rig["lidar_aug"],
+                                        (64, 176), (8, 22), (1.0, 60.0, 4.0))
+        want = vt.downsample(ops.bev_pool_reference(depth, context, geometry))
+    torch.testing.assert_close(out, want, rtol=1e-4, atol=1e-5)
+    assert torch.equal(vt.frustum[..., 2][:, 0, 0], torch.arange(1.0, 60.0, 4.0))

@@ -1,6 +1,7 @@
 """Modules built from attbev_warp.ops."""
 
 from attbev_warp.nn.bev import SECOND, SECONDFPN
+from attbev_warp.nn.camera import DepthLSSTransform, GeneralizedLSSFPN
 from attbev_warp.nn.fuser import CBAM, CBAMFuser, ConvFuser, cbam_reference
 from attbev_warp.nn.vfe import DynamicSimpleVFE, HardSimpleVFE
 
@@ -8,7 +9,9 @@ __all__ = [
     "CBAM",
     "CBAMFuser",
     "ConvFuser",
+    "DepthLSSTransform",
     "DynamicSimpleVFE",
+    "GeneralizedLSSFPN",
     "HardSimpleVFE",
     "SECOND",
     "SECONDFPN",

@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from attbev_warp import ops
-from attbev_warp.nn import SECOND, SECONDFPN, ConvFuser, DepthLSSTransform, GeneralizedLSSFPN
+from attbev_warp.nn import SECOND, SECONDFPN, ConvFuser, DepthLSSTransform, GeneralizedLSSFPN, SwinTransformer
+from attbev_warp.nn.swin import ShiftWindowMSA
 from attbev_warp.testing import real_frame_points, real_rig
 
 EXPECTED = Path(__file__).parent / "data" / "expected_keys.tsv"  # the public mmdet3d BEVFusion checkpoint's keys
@@ -21,7 +22,7 @@ def expected(prefix: str) -> dict[str, tuple[int, ...]]:
 
 @pytest.mark.parametrize("prefix, module", [
     ("pts_backbone", SECOND), ("pts_neck", SECONDFPN), ("fusion_layer", ConvFuser), ("img_neck", GeneralizedLSSFPN),
-    ("view_transform", DepthLSSTransform),
+    ("view_transform", DepthLSSTransform), ("img_backbone", SwinTransformer),
 ])
 def test_state_dict_matches_public_checkpoint(prefix, module):
     got = {k: tuple(v.shape) for k, v in module().state_dict().items()}
@@ -72,3 +73,36 @@ def test_depth_lss_transform_on_real_rig():
         want = vt.downsample(ops.bev_pool_reference(depth, context, geometry))
     torch.testing.assert_close(out, want, rtol=1e-4, atol=1e-5)
     assert torch.equal(vt.frustum[..., 2][:, 0, 0], torch.arange(1.0, 60.0, 4.0))
+
+
+def test_swin_shapes_on_bevfusion_input():
+    swin = SwinTransformer().eval()
+    with torch.no_grad():
+        outs = swin(torch.randn(1, 3, 256, 704))
+    assert [tuple(o.shape) for o in outs] == [(1, 192, 32, 88), (1, 384, 16, 44), (1, 768, 8, 22)]
+
+
+def test_swin_relative_position_index_is_the_original_swin_index():
+    """mmdet builds it with double_step_seq + flip; the original Swin builds it from coordinate differences."""
+    window = 7
+    coords = torch.stack(torch.meshgrid(torch.arange(window), torch.arange(window), indexing="ij")).flatten(1)
+    rel = (coords[:, :, None] - coords[:, None, :]).permute(1, 2, 0) + (window - 1)
+    original = rel[..., 0] * (2 * window - 1) + rel[..., 1]
+    swin = SwinTransformer(depths=(2,), num_heads=(3,), out_indices=(0,))
+    assert torch.equal(swin.stages[0].blocks[0].attn.w_msa.relative_position_index, original)
+
+
+def test_swin_shift_mask_regions():
+    attn = ShiftWindowMSA(dims=6, heads=3, window=7, shift=3)
+    mask = attn.attention_mask(14, 14, "cpu")
+    assert mask.shape == (4, 49, 49) and set(mask.unique().tolist()) == {0.0, -100.0}
+    assert (mask[0] == 0).all()  # the top-left window lies inside one region of the rolled map
+    assert (mask[3] != 0).any()  # the bottom-right window straddles the wrapped regions
+    assert ShiftWindowMSA(6, 3, 7, 0).attention_mask(14, 14, "cpu") is None
+
+
+def test_swin_pads_odd_sizes():
+    swin = SwinTransformer(depths=(2, 2), num_heads=(3, 6), out_indices=(0, 1)).eval()
+    with torch.no_grad():
+        outs = swin(torch.randn(2, 3, 50, 90))  # 13 x 23 tokens: padded to windows of 7, merged with corner padding
+    assert [tuple(o.shape) for o in outs] == [(2, 96, 13, 23), (2, 192, 7, 12)]

@@ -2,6 +2,7 @@
 
 from attbev_warp.nn.bev import SECOND, SECONDFPN
 from attbev_warp.nn.camera import DepthLSSTransform, GeneralizedLSSFPN
+from attbev_warp.nn.swin import SwinTransformer
 from attbev_warp.nn.fuser import CBAM, CBAMFuser, ConvFuser, cbam_reference
 from attbev_warp.nn.vfe import DynamicSimpleVFE, HardSimpleVFE
 
@@ -15,5 +16,6 @@ __all__ = [
     "HardSimpleVFE",
     "SECOND",
     "SECONDFPN",
+    "SwinTransformer",
     "cbam_reference",
 ]

@@ -5,6 +5,7 @@ import torch
 
 from attbev_warp import ops
 from attbev_warp.nn import SECOND, SECONDFPN, ConvFuser, DepthLSSTransform, GeneralizedLSSFPN, SwinTransformer
+from attbev_warp.nn import TransFusionHead
 from attbev_warp.nn.swin import ShiftWindowMSA
 from attbev_warp.testing import real_frame_points, real_rig
 
@@ -22,7 +23,7 @@ def expected(prefix: str) -> dict[str, tuple[int, ...]]:
 
 @pytest.mark.parametrize("prefix, module", [
     ("pts_backbone", SECOND), ("pts_neck", SECONDFPN), ("fusion_layer", ConvFuser), ("img_neck", GeneralizedLSSFPN),
-    ("view_transform", DepthLSSTransform), ("img_backbone", SwinTransformer),
+    ("view_transform", DepthLSSTransform), ("img_backbone", SwinTransformer), ("bbox_head", TransFusionHead),
 ])
 def test_state_dict_matches_public_checkpoint(prefix, module):
     got = {k: tuple(v.shape) for k, v in module().state_dict().items()}
@@ -106,3 +107,46 @@ def test_swin_pads_odd_sizes():
     with torch.no_grad():
         outs = swin(torch.randn(2, 3, 50, 90))  # 13 x 23 tokens: padded to windows of 7, merged with corner padding
     assert [tuple(o.shape) for o in outs] == [(2, 96, 13, 23), (2, 192, 7, 12)]
+
+
+def test_transfusion_head_forward_and_decode():
+    torch.manual_seed(0)
+    head = TransFusionHead(in_channels=16, hidden_channel=32, num_proposals=20, head_conv=8).eval()
+    with torch.no_grad():
+        preds = head(torch.randn(2, 16, 12, 14))
+        dets = head.decode(preds)
+    assert preds["center"].shape == (2, 2, 20) and preds["heatmap"].shape == (2, 10, 20)
+    assert preds["dense_heatmap"].shape == (2, 10, 12, 14) and preds["query_labels"].shape == (2, 20)
+    assert len(dets) == 2 and dets[0].boxes.shape[1] == 9 and (dets[0].scores >= 0).all()
+
+
+def test_heatmap_peaks():
+    head = TransFusionHead(in_channels=4, hidden_channel=8, num_proposals=4)
+    h = torch.zeros(1, 10, 5, 5)
+    h[0, 0, 2, 2], h[0, 0, 2, 3] = 0.9, 0.5  # a peak and a non-peak
+    h[0, 1, 0, 0] = 0.8  # on the border: zeroed for classes 0-7
+    h[0, 8, 0, 0], h[0, 8, 0, 1] = 0.7, 0.6  # pedestrian: kernel 1, every cell kept
+    p = head.peaks(h)
+    assert p[0, 0, 2, 2] == 0.9 and p[0, 0, 2, 3] == 0 and p[0, 1, 0, 0] == 0
+    assert p[0, 8, 0, 0] == 0.7 and p[0, 8, 0, 1] == 0.6
+
+
+def test_decode_boxes():
+    head = TransFusionHead(in_channels=4, hidden_channel=8, num_proposals=2)
+    preds = {
+        "center": torch.tensor([[[90.0, 300.0], [90.0, 90.0]]]),  # [B, (x, y), Q] in grid units
+        "height": torch.tensor([[[1.0, 0.0]]]),
+        "dim": torch.log(torch.tensor([[[4.0, 1.0], [2.0, 1.0], [2.0, 1.0]]])),
+        "rot": torch.tensor([[[1.0, 0.0], [0.0, 1.0]]]),
+        "vel": torch.tensor([[[0.5, 0.0], [0.0, 0.0]]]),
+        "heatmap": torch.tensor([[[10.0, 10.0]] + [[-10.0, -10.0]] * 9]),
+        "query_heatmap_score": torch.full((1, 10, 2), 0.5),
+        "query_labels": torch.tensor([[0, 0]]),
+    }
+    (det,) = head.decode(preds)
+    # query 1 has x = 300 * 0.6 - 54 = 126 m: outside post_center_range, dropped.
+    assert det.boxes.shape == (1, 9)
+    x, y, z, dx, dy, dz, yaw, vx, vy = det.boxes[0].tolist()
+    assert (x, y, z) == pytest.approx((0.0, 0.0, 0.0), abs=1e-5) and (dx, dy, dz) == pytest.approx((4, 2, 2))
+    assert yaw == pytest.approx(torch.pi / 2) and (vx, vy) == (0.5, 0.0)
+    assert det.scores[0] == pytest.approx(torch.sigmoid(torch.tensor(10.0)).item() * 0.5) and det.labels[0] == 0

@@ -3,6 +3,7 @@
 from attbev_warp.nn.bev import SECOND, SECONDFPN
 from attbev_warp.nn.camera import DepthLSSTransform, GeneralizedLSSFPN
 from attbev_warp.nn.swin import SwinTransformer
+from attbev_warp.nn.head import Detections, TransFusionHead
 from attbev_warp.nn.fuser import CBAM, CBAMFuser, ConvFuser, cbam_reference
 from attbev_warp.nn.vfe import DynamicSimpleVFE, HardSimpleVFE
 
@@ -17,5 +18,7 @@ __all__ = [
     "SECOND",
     "SECONDFPN",
     "SwinTransformer",
+    "TransFusionHead",
+    "Detections",
     "cbam_reference",
 ]

@@ -13,20 +13,8 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from attbev_warp import ops
+from attbev_warp.nn.layers import ConvModule
 from attbev_warp.ops.camera import frustum_values
-
-
-class ConvModule(nn.Module):
-    """mmcv's ConvModule as BEVFusion configures it: conv (no bias) + BN + ReLU, keys ``conv.*`` / ``bn.*``."""
-
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, padding: int = 0):
-        super().__init__()
-        self.conv = nn.Conv2d(in_channels, out_channels, kernel_size, padding=padding, bias=False)
-        self.bn = nn.BatchNorm2d(out_channels)
-        self.activate = nn.ReLU()
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.activate(self.bn(self.conv(x)))
 
 
 class GeneralizedLSSFPN(nn.Module):

@@ -1,0 +1,113 @@
+"""Sparse 3D convolution index maps on Warp: output sites of a strided convolution and kernel maps.
+
+Sites are int32 (b, x, y, z) rows of a grid of ``spatial_shape`` (X, Y, Z). Offsets are numbered
+k = (kx * Ky + ky) * Kz + kz, the order of ``torch.nn.functional.conv3d``'s weight taps, and a
+kernel map ``[K, M_out]`` holds, for every output site j and offset k, the input site at
+``out_j * stride - padding + offset_k`` (cross-correlation, as conv3d) or -1.
+"""
+
+from __future__ import annotations
+
+from typing import List, Sequence
+
+import torch
+import warp as wp
+from torch import Tensor
+
+from attbev_warp.kernels import sparse as K
+from attbev_warp.ops import _checks, _warp
+from attbev_warp.ops.voxelize import _next_pow2, unique_keys
+
+
+def _triple(name: str, v, minimum: int) -> List[int]:
+    vals = [int(v)] * 3 if isinstance(v, int) else [int(t) for t in v]
+    if len(vals) != 3 or any(t < minimum for t in vals):
+        raise ValueError(f"{name} must be an int or 3 ints >= {minimum}, got {v}")
+    return vals
+
+
+def conv_output_shape(spatial_shape, kernel_size, stride, padding) -> List[int]:
+    """(n + 2p - k) // s + 1 per axis, as conv3d."""
+    k, s, p = _triple("kernel_size", kernel_size, 1), _triple("stride", stride, 1), _triple("padding", padding, 0)
+    out = [(n + 2 * pp - kk) // ss + 1 for n, kk, ss, pp in zip(spatial_shape, k, s, p)]
+    if any(o < 1 for o in out):
+        raise ValueError(f"spatial_shape {list(spatial_shape)} is smaller than kernel_size {k} with padding {p}")
+    return out
+
+
+def _check_coords(coords) -> None:
+    _checks.tensor("coords", coords, ndim=2, dtypes=(torch.int32,))
+    if coords.shape[1] != 4:
+        raise ValueError(f"coords must be int32 [M, 4] (b, x, y, z), got {tuple(coords.shape)}")
+
+
+def output_sites(coords: Tensor, spatial_shape: Sequence[int], kernel_size, stride, padding) -> tuple[Tensor, List[int]]:
+    """Output sites of a (non-submanifold) sparse convolution: every in-grid site some active input reaches.
+
+    Returns ``(out_coords int32 [M_out, 4] sorted by (b, x, y, z), out_shape)``.
+    """
+    _check_coords(coords)
+    out_shape = conv_output_shape(spatial_shape, kernel_size, stride, padding)
+    k, s, p = _triple("kernel_size", kernel_size, 1), _triple("stride", stride, 1), _triple("padding", padding, 0)
+    return torch.ops.attbev.sparse_output_sites(coords.contiguous(), out_shape, k, s, p), out_shape
+
+
+@torch.library.custom_op("attbev::sparse_output_sites", mutates_args=())
+def _output_sites_op(coords: Tensor, out_shape: List[int], kernel: List[int], stride: List[int], padding: List[int]) -> Tensor:
+    n, taps = coords.shape[0], kernel[0] * kernel[1] * kernel[2]
+    keys = torch.empty((n, taps), dtype=torch.int64, device=coords.device)
+    with _warp.stream_scope(coords):
+        _warp.launch(
+            K.candidate_outputs,
+            (n, taps),
+            [coords, wp.vec3i(out_shape), wp.vec3i(kernel), wp.vec3i(stride), wp.vec3i(padding)],
+            [keys],
+            coords,
+        )
+    uniq = unique_keys(keys.view(-1)).keys
+    x, y, z = out_shape
+    return torch.stack([uniq // (x * y * z), uniq // (y * z) % x, uniq // z % y, uniq % z], dim=1).int()
+
+
+@_output_sites_op.register_fake
+def _(coords, out_shape, kernel, stride, padding):
+    return coords.new_empty((torch.library.get_ctx().new_dynamic_size(), 4))
+
+
+def kernel_map(
+    in_coords: Tensor, in_shape: Sequence[int], out_coords: Tensor, kernel_size, stride=1, padding=0
+) -> Tensor:
+    """int32 [K, M_out]: input site of each (offset, output site), -1 where none is active (see module doc)."""
+    _check_coords(in_coords)
+    _check_coords(out_coords)
+    if out_coords.device != in_coords.device:
+        raise ValueError(f"out_coords is on {out_coords.device} but in_coords is on {in_coords.device}")
+    k, s, p = _triple("kernel_size", kernel_size, 1), _triple("stride", stride, 1), _triple("padding", padding, 0)
+    return torch.ops.attbev.sparse_kernel_map(in_coords.contiguous(), out_coords.contiguous(), list(in_shape), k, s, p)
+
+
+@torch.library.custom_op("attbev::sparse_kernel_map", mutates_args=())
+def _kernel_map_op(
+    in_coords: Tensor, out_coords: Tensor, in_shape: List[int], kernel: List[int], stride: List[int], padding: List[int]
+) -> Tensor:
+    n, m, taps = in_coords.shape[0], out_coords.shape[0], kernel[0] * kernel[1] * kernel[2]
+    dev = in_coords.device
+    table = torch.full((_next_pow2(2 * max(n, 1)),), -1, dtype=torch.int64, device=dev)  # load <= 0.5
+    values = torch.empty(table.shape[0], dtype=torch.int32, device=dev)
+    kmap = torch.empty((taps, m), dtype=torch.int32, device=dev)
+    shape = wp.vec3i(in_shape)
+    with _warp.stream_scope(in_coords):
+        _warp.launch(K.insert_sites, n, [in_coords, shape], [table, values], in_coords)
+        _warp.launch(
+            K.query_kernel_map,
+            (taps, m),
+            [out_coords, shape, wp.vec3i(kernel), wp.vec3i(stride), wp.vec3i(padding), table, values],
+            [kmap],
+            in_coords,
+        )
+    return kmap
+
+
+@_kernel_map_op.register_fake
+def _(in_coords, out_coords, in_shape, kernel, stride, padding):
+    return in_coords.new_empty((kernel[0] * kernel[1] * kernel[2], out_coords.shape[0]))

@@ -1,0 +1,111 @@
+# SPDX-License-Identifier: Apache-2.0
+###########################################################################
+# Sparse-conv kernel maps
+#
+# Warp kernels that build the index maps of sparse 3D convolutions (torch
+# ops in attbev_warp.ops.sparse): a hash of the active sites' packed
+# (b, x, y, z) keys (the voxel module's table), the input site of every
+# (kernel offset, output site), and the candidate output sites of a
+# strided convolution.
+###########################################################################
+
+import warp as wp
+
+from .voxel import EMPTY, hash_insert, splitmix64
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func
+def site_key(b: int, x: int, y: int, z: int, shape: wp.vec3i) -> wp.int64:
+    return ((wp.int64(b) * wp.int64(shape[0]) + wp.int64(x)) * wp.int64(shape[1]) + wp.int64(y)) * wp.int64(shape[2]) + wp.int64(z)
+
+
+@wp.kernel
+def insert_sites(
+    coords: wp.array2d[wp.int32],
+    shape: wp.vec3i,
+    # outputs
+    table: wp.array[wp.int64],
+    values: wp.array[wp.int32],
+):
+    """table[slot] = key of site tid, values[slot] = tid. Sites are distinct: one writer per slot."""
+    tid = wp.tid()
+    key = site_key(coords[tid, 0], coords[tid, 1], coords[tid, 2], coords[tid, 3], shape)
+    values[hash_insert(key, table)] = tid
+
+
+@wp.func
+def find_site(key: wp.int64, table: wp.array[wp.int64], values: wp.array[wp.int32]) -> int:
+    mask = table.shape[0] - 1
+    slot = int(splitmix64(key) & wp.uint64(mask))
+    found = int(-2)
+    while found == -2:
+        k = table[slot]
+        if k == key:
+            found = values[slot]
+        elif k == EMPTY:
+            found = -1
+        else:
+            slot = (slot + 1) & mask
+    return found
+
+
+@wp.kernel
+def query_kernel_map(
+    out_coords: wp.array2d[wp.int32],
+    in_shape: wp.vec3i,
+    kernel: wp.vec3i,
+    stride: wp.vec3i,
+    padding: wp.vec3i,
+    table: wp.array[wp.int64],
+    values: wp.array[wp.int32],
+    # outputs
+    kernel_map: wp.array2d[wp.int32],
+):
+    """kernel_map[k, j] = input site at out * stride - padding + offset_k of output j, or -1.
+
+    Offsets k run over (kx, ky, kz) with kz fastest: conv3d's cross-correlation order.
+    """
+    k, j = wp.tid()
+    kz = k % kernel[2]
+    ky = (k / kernel[2]) % kernel[1]
+    kx = k / (kernel[2] * kernel[1])
+    x = out_coords[j, 1] * stride[0] - padding[0] + kx
+    y = out_coords[j, 2] * stride[1] - padding[1] + ky
+    z = out_coords[j, 3] * stride[2] - padding[2] + kz
+    site = int(-1)
+    if x >= 0 and x < in_shape[0] and y >= 0 and y < in_shape[1] and z >= 0 and z < in_shape[2]:
+        site = find_site(site_key(out_coords[j, 0], x, y, z, in_shape), table, values)
+    kernel_map[k, j] = site
+
+
+@wp.kernel
+def candidate_outputs(
+    in_coords: wp.array2d[wp.int32],
+    out_shape: wp.vec3i,
+    kernel: wp.vec3i,
+    stride: wp.vec3i,
+    padding: wp.vec3i,
+    # outputs
+    keys: wp.array2d[wp.int64],
+):
+    """keys[i, k] = packed output site that input i reaches through offset k, or -1.
+
+    out = (in + padding - offset) / stride when that divides exactly and lands inside out_shape.
+    """
+    i, k = wp.tid()
+    kz = k % kernel[2]
+    ky = (k / kernel[2]) % kernel[1]
+    kx = k / (kernel[2] * kernel[1])
+    px = in_coords[i, 1] + padding[0] - kx
+    py = in_coords[i, 2] + padding[1] - ky
+    pz = in_coords[i, 3] + padding[2] - kz
+    key = EMPTY
+    if px >= 0 and py >= 0 and pz >= 0 and px % stride[0] == 0 and py % stride[1] == 0 and pz % stride[2] == 0:
+        x = px / stride[0]
+        y = py / stride[1]
+        z = pz / stride[2]
+        if x < out_shape[0] and y < out_shape[1] and z < out_shape[2]:
+            key = site_key(in_coords[i, 0], x, y, z, out_shape)
+    keys[i, k] = key

@@ -1,0 +1,84 @@
+import pytest
+import torch
+from torch.nn import functional as F
+
+from attbev_warp.nn.sparse import SparseConv3d, SparseTensor, SubMConv3d
+from attbev_warp.ops import sparse as sparse_ops
+
+
+def random_sparse(device, b=2, shape=(9, 7, 6), c=3, density=0.3, seed=0, dtype=torch.float64):
+    gen = torch.Generator().manual_seed(seed)
+    active = torch.rand((b, *shape), generator=gen) < density
+    idx = active.nonzero().int()
+    feats = torch.randn((idx.shape[0], c), generator=gen, dtype=dtype)
+    return SparseTensor(feats.to(device), idx.to(device), shape, b)
+
+
+def dense_weight(conv):
+    return conv.weight.permute(0, 4, 1, 2, 3)  # [Cout, kx, ky, kz, Cin] -> conv3d's [Cout, Cin, kx, ky, kz]
+
+
+def test_subm_matches_dense_conv3d(device):
+    x = random_sparse(device)
+    conv = SubMConv3d(3, 4, 3, padding=1, bias=True).to(device).double()
+    out = conv(x)
+    assert torch.equal(out.indices, x.indices)
+    dense = F.conv3d(x.dense(), dense_weight(conv), conv.bias, padding=1)
+    i = x.indices.long()
+    torch.testing.assert_close(out.features, dense.permute(0, 2, 3, 4, 1)[i[:, 0], i[:, 1], i[:, 2], i[:, 3]])
+
+
+@pytest.mark.parametrize("kernel, stride, padding", [(3, 2, 1), ((1, 1, 3), (1, 1, 2), 0), (3, 1, 0), (2, 2, 0)])
+def test_sparse_conv_matches_dense_conv3d(device, kernel, stride, padding):
+    x = random_sparse(device, seed=1)
+    conv = SparseConv3d(3, 5, kernel, stride=stride, padding=padding).to(device).double()
+    out = conv(x)
+    want = F.conv3d(x.dense(), dense_weight(conv), stride=stride, padding=padding)
+    assert list(want.shape[2:]) == out.spatial_shape
+    reach = F.conv3d((x.dense().abs().sum(1, keepdim=True) > 0).double(), torch.ones((1, 1, *conv.kernel_size), dtype=torch.float64, device=device),
+                     stride=stride, padding=padding)[:, 0] > 0
+    assert torch.equal(out.indices.long(), reach.nonzero())  # every reachable site, sorted by (b, x, y, z)
+    torch.testing.assert_close(out.dense(), want * reach[:, None])
+
+
+def test_gradients_match_dense(device):
+    x = random_sparse(device, seed=2)
+    x.features.requires_grad_(True)
+    conv = SparseConv3d(3, 2, 3, stride=2, padding=1).to(device).double()
+    out = conv(x)
+    g = torch.randn_like(out.features)
+    got = torch.autograd.grad(out.features, [x.features, conv.weight], g)
+    dense_in = x.dense()
+    want_out = F.conv3d(dense_in, dense_weight(conv), stride=2, padding=1)
+    i = out.indices.long()
+    picked = want_out.permute(0, 2, 3, 4, 1)[i[:, 0], i[:, 1], i[:, 2], i[:, 3]]
+    want = torch.autograd.grad(picked, [x.features, conv.weight], g)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b)
+
+
+def test_indice_key_reuses_maps():
+    x = random_sparse("cpu")
+    a, b = SubMConv3d(3, 3, 3, indice_key="subm1").double(), SubMConv3d(3, 3, 3, indice_key="subm1").double()
+    y = a(x)
+    assert len(x.indice_dict) == 1
+    b(y)
+    assert len(y.indice_dict) == 1 and y.indice_dict is x.indice_dict
+
+
+def test_kernel_map_bad_input():
+    coords = torch.zeros((3, 4), dtype=torch.int32)
+    with pytest.raises(ValueError, match="coords must be int32"):
+        sparse_ops.kernel_map(coords[:, :3], (4, 4, 4), coords, 3)
+    with pytest.raises(ValueError, match="kernel_size must be"):
+        sparse_ops.output_sites(coords, (4, 4, 4), (3, 3), 1, 0)
+    with pytest.raises(ValueError, match="smaller than kernel_size"):
+        sparse_ops.output_sites(coords, (2, 4, 4), 3, 1, 0)
+    with pytest.raises(ValueError, match="indices int32"):
+        SparseTensor(torch.zeros(3, 2), coords.long(), (4, 4, 4), 1)
+
+
+def test_opcheck(device):
+    x = random_sparse(device)
+    torch.library.opcheck(torch.ops.attbev.sparse_kernel_map, (x.indices, x.indices, x.spatial_shape, [3, 3, 3], [1, 1, 1], [1, 1, 1]))
+    torch.library.opcheck(torch.ops.attbev.sparse_output_sites, (x.indices, [5, 4, 3], [3, 3, 3], [2, 2, 2], [1, 1, 1]))

@@ -2,7 +2,8 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from attbev_warp.nn.sparse import SparseConv3d, SparseTensor, SubMConv3d
+from attbev_warp.nn.sparse import BEVFusionSparseEncoder, SparseConv3d, SparseTensor, SubMConv3d
+from test_bev_modules import expected
 from attbev_warp.ops import sparse as sparse_ops
 
 
@@ -82,3 +83,19 @@ def test_opcheck(device):
     x = random_sparse(device)
     torch.library.opcheck(torch.ops.attbev.sparse_kernel_map, (x.indices, x.indices, x.spatial_shape, [3, 3, 3], [1, 1, 1], [1, 1, 1]))
     torch.library.opcheck(torch.ops.attbev.sparse_output_sites, (x.indices, [5, 4, 3], [3, 3, 3], [2, 2, 2], [1, 1, 1]))
+
+
+def test_sparse_encoder_keys_and_layout(device):
+    enc = BEVFusionSparseEncoder()
+    got = {k: tuple(v.shape) for k, v in enc.state_dict().items()}
+    assert got == expected("pts_middle_encoder")
+    small = BEVFusionSparseEncoder(in_channels=4, sparse_shape=(16, 16, 41), base_channels=4, output_channels=6,
+                                   encoder_channels=((4, 4, 8), (8, 8, 8), (8, 8, 8), (8, 8))).to(device).double().eval()
+    x = random_sparse(device, b=2, shape=(16, 16, 41), c=4, density=0.02, seed=3)
+    with torch.no_grad():
+        bev = small(x.features, x.indices, 2)
+        dense = small.conv_out(small.encoder_layers(small.conv_input(x))).dense()  # z: 41 -> 21 -> 11 -> 5 -> 2
+    assert dense.shape == (2, 6, 2, 2, 2) and bev.shape == (2, 12, 2, 2)
+    for c in range(6):
+        for z in range(2):
+            assert torch.equal(bev[:, c * 2 + z], dense[:, c, :, :, z])  # channel c * 2 + z, rows x, columns y

@@ -103,3 +103,87 @@ class SubMConv3d(_SparseConv):
 
 class SparseConv3d(_SparseConv):
     """Sparse convolution: output sites = every in-range site an active input reaches; size (n + 2p - k) // s + 1."""
+
+
+BN_EPS, BN_MOMENTUM = 1e-3, 0.01  # BEVFusion's sparse encoder BatchNorm1d
+
+
+class SparseBatchNorm1d(nn.BatchNorm1d):
+    """BatchNorm1d over the active sites' features."""
+
+    def __init__(self, channels: int):
+        super().__init__(channels, eps=BN_EPS, momentum=BN_MOMENTUM)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace_feature(super().forward(x.features))
+
+
+class SparseReLU(nn.ReLU):
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace_feature(super().forward(x.features))
+
+
+class SparseSequential(nn.Sequential):
+    """nn.Sequential over SparseTensors (keys ``0``, ``1``, ... as spconv's)."""
+
+
+def _conv_bn_relu(conv: _SparseConv) -> SparseSequential:
+    return SparseSequential(conv, SparseBatchNorm1d(conv.out_channels), SparseReLU())
+
+
+class SparseBasicBlock(nn.Module):
+    """conv1 (SubM 3x3x3) -> bn1 -> ReLU -> conv2 -> bn2 -> + identity -> ReLU (mmdet3d's SparseBasicBlock)."""
+
+    def __init__(self, channels: int, indice_key: str | None = None):
+        super().__init__()
+        self.conv1 = SubMConv3d(channels, channels, 3, padding=1, indice_key=indice_key)
+        self.bn1 = SparseBatchNorm1d(channels)
+        self.conv2 = SubMConv3d(channels, channels, 3, padding=1, indice_key=indice_key)
+        self.bn2 = SparseBatchNorm1d(channels)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        out = self.bn1(self.conv1(x))
+        out = self.bn2(self.conv2(out.replace_feature(out.features.relu())))
+        return out.replace_feature((out.features + x.features).relu())
+
+
+class BEVFusionSparseEncoder(nn.Module):
+    """BEVFusion's LiDAR backbone (spec §5), state_dict keys as ``pts_middle_encoder.*``.
+
+    ``forward(voxel_features [M, C], coords int32 [M, 4] (b, x, y, z), batch_size) -> [B, out*2, X/8, Y/8]``
+    (nuScenes: [B, 256, 180, 180], rows x, columns y, channel c * 2 + z).
+    """
+
+    def __init__(
+        self,
+        in_channels: int = 5,
+        sparse_shape: Sequence[int] = (1440, 1440, 41),
+        base_channels: int = 16,
+        output_channels: int = 128,
+        encoder_channels=((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128)),
+        encoder_paddings=((0, 0, 1), (0, 0, 1), (0, 0, (1, 1, 0)), (0, 0)),
+    ):
+        super().__init__()
+        self.sparse_shape = [int(s) for s in sparse_shape]
+        self.conv_input = _conv_bn_relu(SubMConv3d(in_channels, base_channels, 3, padding=1, indice_key="subm1"))
+        self.encoder_layers = SparseSequential()
+        cin = base_channels
+        for i, (channels, paddings) in enumerate(zip(encoder_channels, encoder_paddings)):
+            stage = SparseSequential()
+            for j, (cout, pad) in enumerate(zip(channels, paddings)):
+                if i != len(encoder_channels) - 1 and j == len(channels) - 1:
+                    stage.add_module(str(j), _conv_bn_relu(SparseConv3d(cin, cout, 3, stride=2, padding=pad, indice_key=f"spconv{i + 1}")))
+                else:
+                    stage.add_module(str(j), SparseBasicBlock(cout))
+                cin = cout
+            self.encoder_layers.add_module(f"encoder_layer{i + 1}", stage)
+        self.conv_out = _conv_bn_relu(
+            SparseConv3d(cin, output_channels, (1, 1, 3), stride=(1, 1, 2), padding=0, indice_key="spconv_down2")
+        )
+
+    def forward(self, voxel_features: Tensor, coords: Tensor, batch_size: int) -> Tensor:
+        x = SparseTensor(voxel_features, coords, self.sparse_shape, batch_size)
+        x = self.conv_out(self.encoder_layers(self.conv_input(x)))
+        dense = x.dense()  # [B, C, X, Y, Z]
+        b, c, gx, gy, gz = dense.shape
+        return dense.permute(0, 1, 4, 2, 3).reshape(b, c * gz, gx, gy)

@@ -39,6 +39,43 @@ def _bench_ops(args: argparse.Namespace) -> int:
     return 0
 
 
+def _infer(args: argparse.Namespace) -> int:
+    import json
+    import time
+
+    from attbev_warp.data import sample
+    from attbev_warp.models import build_model, load_bevfusion_checkpoint
+    from attbev_warp.nn.head import CLASSES
+
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        print("attbev infer: --device cuda asked for, but torch sees no CUDA device", file=sys.stderr)
+        return 2
+    torch.manual_seed(0)
+    model = build_model(args.preset).eval().to(args.device)
+    if args.checkpoint:
+        report = load_bevfusion_checkpoint(model, args.checkpoint)
+        print(f"loaded {args.checkpoint}: {len(report.missing)} keys left fresh, {len(report.converted)} converted")
+    else:
+        print("no --checkpoint: the weights are random, so the boxes below are meaningless (they show the pipeline runs)")
+    batch = sample.sample_batch(model.cfg.image_size, args.device)
+    t0 = time.perf_counter()
+    (det,) = model.predict(batch)
+    seconds = time.perf_counter() - t0
+    print(f"{args.preset} on the bundled nuScenes frame {batch['token']} ({args.device}): "
+          f"{det.boxes.shape[0]} boxes in {seconds:.2f} s")
+    print(f"{'class':<22}{'score':>7}   x, y, z_bottom, dx, dy, dz, yaw, vx, vy (LiDAR frame)")
+    order = det.scores.argsort(descending=True)[: args.top]
+    for i in order.tolist():
+        box = ", ".join(f"{v:.2f}" for v in det.boxes[i].tolist())
+        print(f"{CLASSES[int(det.labels[i])]:<22}{float(det.scores[i]):>7.3f}   {box}")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"token": batch["token"], "preset": args.preset, "checkpoint": args.checkpoint,
+                       "boxes": det.boxes.tolist(), "scores": det.scores.tolist(), "labels": det.labels.tolist()}, f)
+        print(f"wrote {args.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="attbev", description="AttBEV / BEVFusion with NVIDIA Warp kernels")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -49,6 +86,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--iters", type=int, default=0, help="timed calls per case (default 100 on CUDA, 5 on CPU)")
     p.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     p.set_defaults(func=_bench_ops)
+    p = sub.add_parser("infer", help="run a detector on the bundled real nuScenes frame")
+    p.add_argument("--preset", default="attbev", help="attbev (default), bevfusion, attbev-tiny, bevfusion-tiny")
+    p.add_argument("--checkpoint", help="mmdet3d BEVFusion weights (.pth); without it the weights are random")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--top", type=int, default=10, help="boxes to print")
+    p.add_argument("--out", metavar="PATH", help="also write the detections as JSON")
+    p.set_defaults(func=_infer)
     args = parser.parse_args(argv)
     return args.func(args)
 

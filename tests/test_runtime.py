@@ -112,3 +112,12 @@ def test_descriptor_matches_from_torch():
             assert getattr(ours, field) == getattr(theirs, field), field
         assert list(ours.shape)[: t.dim()] == list(theirs.shape)[: t.dim()]
         assert list(ours.strides)[: t.dim()] == list(theirs.strides)[: t.dim()]
+
+
+def test_cli_infer_on_the_bundled_frame(tmp_path, capsys):
+    path = tmp_path / "det.json"
+    assert cli.main(["infer", "--preset", "attbev-tiny", "--top", "3", "--out", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "weights are random" in out and "ca9a282c9e77460f8360f564131a8af5" in out
+    det = json.loads(path.read_text())
+    assert len(det["boxes"]) == len(det["scores"]) == len(det["labels"]) > 0 and len(det["boxes"][0]) == 9

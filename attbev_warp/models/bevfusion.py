@@ -1,0 +1,166 @@
+"""The BEVFusion / AttBEV detector assembled from the modules, with presets.
+
+Presets (``build_model(name, **overrides)``):
+
+* ``bevfusion``: mmdet3d's lidar-cam config: hard voxelization (10 points, 120k/160k voxels)
+  and the mean VFE, ConvFuser.
+* ``attbev``: dynamic voxelization + DynamicSimpleVFE (mean of all points) and CBAM-Fuser.
+* ``bevfusion-tiny`` / ``attbev-tiny``: the same graphs with small channels, a coarse grid and
+  small images, for CPU tests.
+
+``model.predict(batch)`` returns per sample ``Detections(boxes [K, 9], scores [K], labels [K])``
+in the LiDAR frame (x, y, z_bottom, dx, dy, dz, yaw, vx, vy), BEVFusion's class order. ``batch``
+holds ``points`` (B clouds [N, 5]), ``images`` [B, 6, 3, H, W] (normalised) and the
+calibration ``lidar2image``, ``camera_intrinsics``, ``camera2lidar``, ``img_aug_matrix`` [B, 6, 4, 4],
+``lidar_aug_matrix`` [B, 4, 4].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from attbev_warp.nn import (
+    SECOND,
+    SECONDFPN,
+    CBAMFuser,
+    ConvFuser,
+    DepthLSSTransform,
+    Detections,
+    DynamicSimpleVFE,
+    GeneralizedLSSFPN,
+    HardSimpleVFE,
+    SwinTransformer,
+    TransFusionHead,
+)
+from attbev_warp.nn.sparse import BEVFusionSparseEncoder
+
+
+@dataclass
+class BEVFusionConfig:
+    """Every size that differs between the presets; the rest is fixed by BEVFusion's architecture."""
+
+    voxelization: str = "hard"  # "hard" (BEVFusion) or "dynamic" (AttBEV)
+    fuser: str = "conv"  # "conv" (BEVFusion) or "cbam" (AttBEV)
+    point_cloud_range: Sequence[float] = (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0)
+    voxel_size: Sequence[float] = (0.075, 0.075, 0.2)
+    max_points: int = 10
+    max_voxels: Sequence[int] = (120000, 160000)
+    point_features: int = 5
+    image_size: Sequence[int] = (256, 704)
+    swin_embed_dims: int = 96
+    swin_depths: Sequence[int] = (2, 2, 6, 2)
+    swin_heads: Sequence[int] = (3, 6, 12, 24)
+    camera_channels: int = 256  # FPN output
+    camera_bev_channels: int = 80
+    camera_bev_cell: float = 0.3  # xbound / ybound step
+    dbound: Sequence[float] = (1.0, 60.0, 0.5)
+    sparse_base_channels: int = 16
+    sparse_encoder_channels: Sequence[Sequence[int]] = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128))
+    lidar_bev_channels: int = 128  # sparse encoder output channels (x 2 z slices)
+    fused_channels: int = 256
+    second_channels: Sequence[int] = (128, 256)
+    second_layers: Sequence[int] = (5, 5)
+    neck_channels: Sequence[int] = (256, 256)
+    head_hidden: int = 128
+    num_proposals: int = 200
+    cbam: dict = field(default_factory=dict)
+
+    @property
+    def grid(self) -> list[int]:
+        lo, hi = self.point_cloud_range[:3], self.point_cloud_range[3:]
+        return [round((h - l) / s) for l, h, s in zip(lo, hi, self.voxel_size)]
+
+
+PRESETS: dict[str, dict] = {
+    "bevfusion": {},
+    "attbev": dict(voxelization="dynamic", fuser="cbam"),
+}
+_TINY = dict(
+    point_cloud_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0), voxel_size=(0.8, 0.8, 0.2), max_voxels=(30000, 30000),
+    image_size=(64, 176), swin_embed_dims=24, swin_depths=(2, 2, 2, 2), swin_heads=(1, 2, 4, 8), camera_channels=32,
+    camera_bev_channels=16, camera_bev_cell=3.2, dbound=(1.0, 60.0, 4.0), sparse_base_channels=8,
+    sparse_encoder_channels=((8, 8, 16), (16, 16, 16), (16, 16, 32), (32, 32)), lidar_bev_channels=32,
+    fused_channels=32, second_channels=(32, 64), second_layers=(1, 1), neck_channels=(32, 32), head_hidden=32,
+    num_proposals=50,
+)
+PRESETS["bevfusion-tiny"] = dict(_TINY)
+PRESETS["attbev-tiny"] = dict(_TINY, voxelization="dynamic", fuser="cbam")
+
+
+class BEVFusion(nn.Module):
+    """BEVFusion / AttBEV (see module doc). Attribute names are mmdet3d's state_dict prefixes."""
+
+    def __init__(self, cfg: BEVFusionConfig):
+        super().__init__()
+        self.cfg = cfg
+        gx, gy, gz = cfg.grid
+        pcr = cfg.point_cloud_range
+        if cfg.voxelization == "hard":
+            self.pts_voxel_encoder: nn.Module = HardSimpleVFE(cfg.voxel_size, pcr, cfg.max_points, cfg.max_voxels)
+        elif cfg.voxelization == "dynamic":
+            self.pts_voxel_encoder = DynamicSimpleVFE(cfg.voxel_size, pcr)
+        else:
+            raise ValueError(f"voxelization must be 'hard' or 'dynamic', got {cfg.voxelization!r}")
+        self.pts_middle_encoder = BEVFusionSparseEncoder(
+            cfg.point_features, (gx, gy, gz + 1), cfg.sparse_base_channels, cfg.lidar_bev_channels,
+            cfg.sparse_encoder_channels,
+        )
+        dims = [cfg.swin_embed_dims * 2**i for i in range(4)]
+        self.img_backbone = SwinTransformer(cfg.swin_embed_dims, cfg.swin_depths, cfg.swin_heads)
+        self.img_neck = GeneralizedLSSFPN(dims[1:], cfg.camera_channels)
+        h, w = cfg.image_size
+        cell = cfg.camera_bev_cell
+        self.view_transform = DepthLSSTransform(
+            cfg.camera_channels, cfg.camera_bev_channels, cfg.image_size, (h // 8, w // 8),
+            (pcr[0], pcr[3], cell), (pcr[1], pcr[4], cell), (-10.0, 10.0, 20.0), cfg.dbound,
+        )
+        fuser_in = (cfg.camera_bev_channels, 2 * cfg.lidar_bev_channels)
+        if cfg.fuser == "conv":
+            self.fusion_layer: nn.Module = ConvFuser(fuser_in, cfg.fused_channels)
+        elif cfg.fuser == "cbam":
+            self.fusion_layer = CBAMFuser(fuser_in, cfg.fused_channels, **cfg.cbam)
+        else:
+            raise ValueError(f"fuser must be 'conv' or 'cbam', got {cfg.fuser!r}")
+        self.pts_backbone = SECOND(cfg.fused_channels, cfg.second_channels, cfg.second_layers)
+        self.pts_neck = SECONDFPN(cfg.second_channels, cfg.neck_channels)
+        self.bbox_head = TransFusionHead(
+            sum(cfg.neck_channels), cfg.head_hidden, num_proposals=cfg.num_proposals,
+            voxel_size=cfg.voxel_size[:2], pc_range=pcr[:2],
+        )
+
+    def extract_feat(self, batch: dict) -> Tensor:
+        images = batch["images"]
+        b, n = images.shape[:2]
+        cam = self.img_neck(self.img_backbone(images.flatten(0, 1)))[0]
+        cam = cam.view(b, n, *cam.shape[1:])
+        cam_bev = self.view_transform(
+            cam, batch["points"], batch["lidar2image"], batch["camera_intrinsics"], batch["camera2lidar"],
+            batch["img_aug_matrix"], batch["lidar_aug_matrix"],
+        )
+        feats, coords = self.pts_voxel_encoder(batch["points"])
+        lidar_bev = self.pts_middle_encoder(feats, coords, len(batch["points"]))
+        fused = self.fusion_layer([cam_bev, lidar_bev])
+        return self.pts_neck(self.pts_backbone(fused))
+
+    def forward(self, batch: dict) -> dict[str, Tensor]:
+        return self.bbox_head(self.extract_feat(batch))
+
+    @torch.no_grad()
+    def predict(self, batch: dict) -> list[Detections]:
+        return self.bbox_head.decode(self(batch))
+
+
+def build_model(preset: str = "attbev", **overrides) -> BEVFusion:
+    """A model from a preset (``PRESETS``) with field overrides, e.g. ``build_model("attbev", num_proposals=100)``."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    names = {f.name for f in dataclasses.fields(BEVFusionConfig)}
+    unknown = set(overrides) - names
+    if unknown:
+        raise ValueError(f"unknown config fields {sorted(unknown)}; known: {sorted(names)}")
+    return BEVFusion(BEVFusionConfig(**{**PRESETS[preset], **overrides}))

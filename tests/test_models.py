@@ -1,0 +1,53 @@
+import pytest
+import torch
+
+from attbev_warp.data import sample
+from attbev_warp.models import build_model, load_bevfusion_checkpoint
+
+from test_bev_modules import EXPECTED
+
+
+def test_full_presets_have_the_public_checkpoint_keys():
+    want = {}
+    for line in EXPECTED.read_text().splitlines():
+        name, shape = line.split("\t")
+        want[name] = tuple(int(s) for s in shape.strip("[]").split(",") if s.strip())
+    got = {k: tuple(v.shape) for k, v in build_model("bevfusion").state_dict().items()}
+    assert got == want  # all 582 keys and shapes
+    attbev = {k: tuple(v.shape) for k, v in build_model("attbev").state_dict().items()}
+    assert set(attbev) - set(want) == {k for k in attbev if k.startswith("fusion_layer.attention.")}
+
+
+@pytest.mark.parametrize("preset", ["bevfusion-tiny", "attbev-tiny"])
+def test_predict_on_the_bundled_frame(preset):
+    torch.manual_seed(0)
+    model = build_model(preset).eval()
+    batch = sample.sample_batch(model.cfg.image_size)
+    (det,) = model.predict(batch)
+    assert det.boxes.shape[1] == 9 and det.boxes.shape[0] == det.scores.shape[0] == det.labels.shape[0] <= 50
+    assert ((det.labels >= 0) & (det.labels < 10)).all() and (det.scores >= 0).all() and (det.scores <= 1).all()
+    assert (det.boxes[:, 3:6] > 0).all()
+
+
+def test_checkpoint_loading_and_reports():
+    src = build_model("bevfusion-tiny")
+    state = {f"module.{k}": v for k, v in src.state_dict().items()}
+    key = "pts_middle_encoder.conv_input.0.weight"
+    state[f"module.{key}"] = state[f"module.{key}"].permute(1, 2, 3, 4, 0)  # spconv 1 layout
+    dst = build_model("attbev-tiny")
+    report = load_bevfusion_checkpoint(dst, {"state_dict": state})
+    assert report.converted == [key] and not report.unexpected
+    assert report.missing and all(k.startswith("fusion_layer.attention.") for k in report.missing)
+    assert torch.equal(dst.state_dict()[key], src.state_dict()[key])
+    assert torch.equal(dst.fusion_layer[0].weight, src.fusion_layer[0].weight)
+    del state["module.bbox_head.shared_conv.bias"]
+    state["module.extra.weight"] = torch.zeros(1)
+    with pytest.raises(KeyError, match="bbox_head.shared_conv.bias.*extra.weight"):
+        load_bevfusion_checkpoint(build_model("bevfusion-tiny"), state)
+
+
+def test_build_model_rejects_unknown():
+    with pytest.raises(ValueError, match="preset must be one of"):
+        build_model("pointpillars")
+    with pytest.raises(ValueError, match="unknown config fields"):
+        build_model("attbev-tiny", num_propsals=3)

@@ -107,12 +107,12 @@ def build_synthetic_nuscenes(root: str | Path, seed: int = 0) -> Path:
         probes = [("car", "vehicle.car", "vehicle.parked", 0.0, (1.9, 4.5, 1.6), 12.0, 2.9, 0),  # no LiDAR points
                   ("car", "vehicle.car", "vehicle.parked", 0.0, (1.9, 4.5, 1.6), 70.0, 1.0, None)]  # beyond 50 m
         instances = []
-        for k, (det, cat, attr, speed, wlh, radius, bearing, *pts) in enumerate(tracks + probes):
+        for k, (_, cat, attr, speed, wlh, radius, bearing, *pts) in enumerate(tracks + probes):
             inst = _token("instance", scene, k)
             ann = [_token("ann", scene, k, i) for i in range(SAMPLES_PER_SCENE)]
             tables["instance"].append({"token": inst, "category_token": categories[cat], "nbr_annotations": len(ann),
                                        "first_annotation_token": ann[0], "last_annotation_token": ann[-1]})
-            instances.append((inst, ann, det, cat, attr, speed, wlh, radius, bearing, pts[0] if pts else None))
+            instances.append((inst, ann, attr, speed, wlh, radius, bearing, pts[0] if pts else None))
         for i, sample in enumerate(sample_tokens):
             t_us = 1_600_000_000_000_000 + s * 100_000_000 + i * SAMPLE_INTERVAL_US
             pose = _token("ego_pose", scene, i)
@@ -122,7 +122,7 @@ def build_synthetic_nuscenes(root: str | Path, seed: int = 0) -> Path:
                                      "prev": sample_tokens[i - 1] if i else "",
                                      "next": sample_tokens[i + 1] if i + 1 < SAMPLES_PER_SCENE else ""})
             cloud = [np.c_[rng.uniform(-40, 40, (2000, 2)), np.full(2000, -LIDAR_TRANSLATION[2])]]  # ground, LiDAR frame
-            for inst, ann, det, cat, attr, speed, wlh, radius, bearing, pts in instances:
+            for inst, ann, attr, speed, wlh, radius, bearing, pts in instances:
                 heading = bearing + np.pi / 2  # tracks move tangentially around the ego
                 centre_ego = np.array([radius * np.cos(bearing), radius * np.sin(bearing), wlh[2] / 2])
                 centre_ego[:2] += speed * i * SAMPLE_INTERVAL_US / 1e6 * np.array([np.cos(heading), np.sin(heading)])

@@ -1,0 +1,40 @@
+import numpy as np
+import pytest
+
+from attbev_warp.data import infos, sample
+from attbev_warp.data.infos import CAMERAS, InfoPklDataset
+
+
+def test_info_pkl_dataset_on_the_bundled_frame():
+    ds = InfoPklDataset(sample.INFO_FILE, sample.SAMPLE_DIR)
+    item = ds[0]
+    raw = infos.load_info_pkl(sample.INFO_FILE)["data_list"][0]
+    assert len(ds) == 1 and len(raw["instances"]) == 69
+    # 69 GT boxes: one of a class outside the 10 and three with no LiDAR/radar point are dropped.
+    assert item["gt_boxes"].shape == (65, 9) and item["gt_labels"].shape == (65,)
+    assert item["points"].shape == (34688, 5) and not item["points"][:, 4].any()
+    assert item["images"].shape == (6, 3, 256, 704) and item["images"].dtype == np.float32
+    np.testing.assert_allclose(item["img_aug_matrix"][0], [[0.48, 0, 0, -32], [0, 0.48, 0, -176], [0, 0, 1, 0], [0, 0, 0, 1]])
+    # BEVFusion's order: pedestrian is label 8 (7 in the info file); 27 of the frame's 30 have points.
+    assert int((item["gt_labels"] == 8).sum()) == 27
+
+
+def test_gt_centres_project_onto_center_2d():
+    """The LiDAR-frame GT (from 'instances') and our lidar2image hit the camera annotations' center_2d."""
+    item = InfoPklDataset(sample.INFO_FILE, sample.SAMPLE_DIR)[0]
+    raw = infos.load_info_pkl(sample.INFO_FILE)["data_list"][0]
+    centres = item["gt_boxes"][:, :3].astype(np.float64)
+    centres[:, 2] += item["gt_boxes"][:, 5] / 2  # gravity centre
+    nearest = []
+    for n, cam in enumerate(CAMERAS):
+        q = (item["lidar2image"][n] @ np.c_[centres, np.ones(len(centres))].T).T
+        uv = q[q[:, 2] > 0, :2] / q[q[:, 2] > 0, 2:3]
+        nearest += [np.linalg.norm(uv - np.asarray(ci["center_2d"]), axis=1).min() for ci in raw["cam_instances"][cam]]
+    nearest = np.asarray(nearest)
+    assert len(nearest) == 84 and (nearest < 0.01).sum() >= 81  # the rest belong to the dropped boxes
+
+
+def test_missing_files_are_named(tmp_path):
+    ds = InfoPklDataset(sample.INFO_FILE, tmp_path)
+    with pytest.raises(FileNotFoundError, match="LIDAR_TOP.*does not exist under data_root"):
+        ds[0]

@@ -36,6 +36,12 @@ def insert_sites(
 
 
 @wp.func
+def kernel_offset(k: int, kernel: wp.vec3i) -> wp.vec3i:
+    """(kx, ky, kz) of flat offset k, kz fastest: conv3d's weight-tap order."""
+    return wp.vec3i(k / (kernel[2] * kernel[1]), (k / kernel[2]) % kernel[1], k % kernel[2])
+
+
+@wp.func
 def find_site(key: wp.int64, table: wp.array[wp.int64], values: wp.array[wp.int32]) -> int:
     mask = table.shape[0] - 1
     slot = int(splitmix64(key) & wp.uint64(mask))
@@ -63,17 +69,12 @@ def query_kernel_map(
     # outputs
     kernel_map: wp.array2d[wp.int32],
 ):
-    """kernel_map[k, j] = input site at out * stride - padding + offset_k of output j, or -1.
-
-    Offsets k run over (kx, ky, kz) with kz fastest: conv3d's cross-correlation order.
-    """
+    """kernel_map[k, j] = input site at out * stride - padding + offset_k of output j, or -1."""
     k, j = wp.tid()
-    kz = k % kernel[2]
-    ky = (k / kernel[2]) % kernel[1]
-    kx = k / (kernel[2] * kernel[1])
-    x = out_coords[j, 1] * stride[0] - padding[0] + kx
-    y = out_coords[j, 2] * stride[1] - padding[1] + ky
-    z = out_coords[j, 3] * stride[2] - padding[2] + kz
+    off = kernel_offset(k, kernel)
+    x = out_coords[j, 1] * stride[0] - padding[0] + off[0]
+    y = out_coords[j, 2] * stride[1] - padding[1] + off[1]
+    z = out_coords[j, 3] * stride[2] - padding[2] + off[2]
     site = int(-1)
     if x >= 0 and x < in_shape[0] and y >= 0 and y < in_shape[1] and z >= 0 and z < in_shape[2]:
         site = find_site(site_key(out_coords[j, 0], x, y, z, in_shape), table, values)
@@ -95,12 +96,10 @@ def candidate_outputs(
     out = (in + padding - offset) / stride when that divides exactly and lands inside out_shape.
     """
     i, k = wp.tid()
-    kz = k % kernel[2]
-    ky = (k / kernel[2]) % kernel[1]
-    kx = k / (kernel[2] * kernel[1])
-    px = in_coords[i, 1] + padding[0] - kx
-    py = in_coords[i, 2] + padding[1] - ky
-    pz = in_coords[i, 3] + padding[2] - kz
+    off = kernel_offset(k, kernel)
+    px = in_coords[i, 1] + padding[0] - off[0]
+    py = in_coords[i, 2] + padding[1] - off[1]
+    pz = in_coords[i, 3] + padding[2] - off[2]
     key = EMPTY
     if px >= 0 and py >= 0 and pz >= 0 and px % stride[0] == 0 and py % stride[1] == 0 and pz % stride[2] == 0:
         x = px / stride[0]

@@ -39,6 +39,21 @@ def _bench_ops(args: argparse.Namespace) -> int:
     return 0
 
 
+def _config(args: argparse.Namespace):
+    """The model config of --config (a file) or --preset, with the --set overrides applied."""
+    from attbev_warp.models import BEVFusionConfig, preset_config
+
+    cfg = BEVFusionConfig.load(args.config) if args.config else preset_config(args.preset)
+    return cfg.override(args.set or [])
+
+
+def _print_config(args: argparse.Namespace) -> int:
+    import yaml
+
+    print(yaml.safe_dump(_config(args).to_dict(), sort_keys=False), end="")
+    return 0
+
+
 def _infer(args: argparse.Namespace) -> int:
     import json
     import time
@@ -51,7 +66,7 @@ def _infer(args: argparse.Namespace) -> int:
         print("attbev infer: --device cuda asked for, but torch sees no CUDA device", file=sys.stderr)
         return 2
     torch.manual_seed(0)
-    model = build_model(args.preset).eval().to(args.device)
+    model = build_model(_config(args)).eval().to(args.device)
     if args.checkpoint:
         report = load_bevfusion_checkpoint(model, args.checkpoint)
         print(f"loaded {args.checkpoint}: {len(report.missing)} keys left fresh, {len(report.converted)} converted")
@@ -86,8 +101,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--iters", type=int, default=0, help="timed calls per case (default 100 on CUDA, 5 on CPU)")
     p.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     p.set_defaults(func=_bench_ops)
+    def model_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--preset", default="attbev", help="attbev (default), bevfusion, attbev-tiny, bevfusion-tiny")
+        p.add_argument("--config", help="a config file (YAML or JSON, as print-config writes) instead of --preset")
+        p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override a field (repeatable; dotted for cbam.*)")
+
+    p = sub.add_parser("print-config", help="print a preset's (or a file's) config with overrides, as YAML")
+    model_args(p)
+    p.set_defaults(func=_print_config)
     p = sub.add_parser("infer", help="run a detector on the bundled real nuScenes frame")
-    p.add_argument("--preset", default="attbev", help="attbev (default), bevfusion, attbev-tiny, bevfusion-tiny")
+    model_args(p)
     p.add_argument("--checkpoint", help="mmdet3d BEVFusion weights (.pth); without it the weights are random")
     p.add_argument("--device", default="cpu")
     p.add_argument("--top", type=int, default=10, help="boxes to print")

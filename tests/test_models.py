@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from attbev_warp.data import sample
-from attbev_warp.models import build_model, load_bevfusion_checkpoint
+from attbev_warp.models import BEVFusionConfig, build_model, load_bevfusion_checkpoint, preset_config
 
 from test_bev_modules import EXPECTED
 
@@ -51,3 +51,27 @@ def test_build_model_rejects_unknown():
         build_model("pointpillars")
     with pytest.raises(ValueError, match="unknown config fields"):
         build_model("attbev-tiny", num_propsals=3)
+
+
+@pytest.mark.parametrize("suffix", [".json", ".yaml"])
+def test_config_round_trip_and_overrides(tmp_path, suffix):
+    cfg = preset_config("attbev-tiny").override(["num_proposals=20", "cbam.reduction=8", "max_voxels=[100, 200]"])
+    assert cfg.num_proposals == 20 and cfg.cbam == {"reduction": 8} and list(cfg.max_voxels) == [100, 200]
+    path = tmp_path / f"cfg{suffix}"
+    cfg.dump(path)
+    assert BEVFusionConfig.load(path).to_dict() == cfg.to_dict()
+    assert build_model(BEVFusionConfig.load(path)).fusion_layer.attention.reduction == 8
+    with pytest.raises(ValueError, match="unknown config field 'num_propsals'"):
+        cfg.override(["num_propsals=3"])
+    with pytest.raises(ValueError, match="must look like field=value"):
+        cfg.override(["num_proposals"])
+    with pytest.raises(ValueError, match="is not a mapping field"):
+        cfg.override(["num_proposals.x=1"])
+
+
+def test_cli_print_config(capsys):
+    from attbev_warp import cli
+
+    assert cli.main(["print-config", "--preset", "bevfusion", "--set", "num_proposals=100"]) == 0
+    out = capsys.readouterr().out
+    assert "num_proposals: 100" in out and "voxelization: hard" in out

@@ -18,10 +18,13 @@ calibration ``lidar2image``, ``camera_intrinsics``, ``camera2lidar``, ``img_aug_
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
-from typing import Sequence
+from pathlib import Path
+from typing import Mapping, Sequence
 
 import torch
+import yaml
 from torch import Tensor, nn
 
 from attbev_warp.nn import (
@@ -69,6 +72,47 @@ class BEVFusionConfig:
     head_hidden: int = 128
     num_proposals: int = 200
     cbam: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def dump(self, path: str | Path) -> None:
+        """Write the config as JSON (``.json``) or YAML (``.yaml`` / ``.yml``)."""
+        path = Path(path)
+        text = json.dumps(self.to_dict(), indent=1) if path.suffix == ".json" else yaml.safe_dump(self.to_dict(), sort_keys=False)
+        path.write_text(text)
+
+    @classmethod
+    def from_dict(cls, values: Mapping) -> "BEVFusionConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - names
+        if unknown:
+            raise ValueError(f"unknown config fields {sorted(unknown)}; known: {sorted(names)}")
+        return cls(**values)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "BEVFusionConfig":
+        """Read a config written by :meth:`dump` (JSON or YAML; missing fields keep their defaults)."""
+        text = Path(path).read_text()
+        return cls.from_dict(json.loads(text) if Path(path).suffix == ".json" else yaml.safe_load(text) or {})
+
+    def override(self, assignments: Sequence[str]) -> "BEVFusionConfig":
+        """A copy with ``field=value`` or dotted ``field.key=value`` assignments (values parsed as YAML)."""
+        values = self.to_dict()
+        for item in assignments:
+            key, sep, raw = item.partition("=")
+            if not sep:
+                raise ValueError(f"override {item!r} must look like field=value or field.key=value")
+            *parents, leaf = key.strip().split(".")
+            target = values
+            for part in parents:
+                if not isinstance(target.get(part), dict):
+                    raise ValueError(f"override {item!r}: {part!r} is not a mapping field")
+                target = target[part]
+            if not parents and leaf not in values:
+                raise ValueError(f"unknown config field {leaf!r} in override {item!r}")
+            target[leaf] = yaml.safe_load(raw)
+        return self.from_dict(values)
 
     @property
     def grid(self) -> list[int]:
@@ -155,12 +199,23 @@ class BEVFusion(nn.Module):
         return self.bbox_head.decode(self(batch))
 
 
-def build_model(preset: str = "attbev", **overrides) -> BEVFusion:
-    """A model from a preset (``PRESETS``) with field overrides, e.g. ``build_model("attbev", num_proposals=100)``."""
+def _plain(value):
+    """Tuples -> lists (JSON/YAML round trip), recursively."""
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+def preset_config(preset: str) -> BEVFusionConfig:
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    names = {f.name for f in dataclasses.fields(BEVFusionConfig)}
-    unknown = set(overrides) - names
-    if unknown:
-        raise ValueError(f"unknown config fields {sorted(unknown)}; known: {sorted(names)}")
-    return BEVFusion(BEVFusionConfig(**{**PRESETS[preset], **overrides}))
+    return BEVFusionConfig(**PRESETS[preset])
+
+
+def build_model(preset: str | BEVFusionConfig = "attbev", **overrides) -> BEVFusion:
+    """A model from a preset name (``PRESETS``) or a config, with field overrides,
+    e.g. ``build_model("attbev", num_proposals=100)``."""
+    cfg = preset if isinstance(preset, BEVFusionConfig) else preset_config(preset)
+    return BEVFusion(BEVFusionConfig.from_dict({**dataclasses.asdict(cfg), **overrides}))

@@ -99,3 +99,21 @@ def test_sparse_encoder_keys_and_layout(device):
     for c in range(6):
         for z in range(2):
             assert torch.equal(bev[:, c * 2 + z], dense[:, c, :, :, z])  # channel c * 2 + z, rows x, columns y
+
+
+def test_sparse_conv_op_gradcheck_determinism_and_opcheck(device):
+    x = random_sparse(device, shape=(5, 4, 3), c=2, density=0.4, seed=5)
+    kmap = sparse_ops.kernel_map(x.indices, x.spatial_shape, x.indices, 3, 1, 1)
+    feats = x.features.clone().requires_grad_(True)
+    weight = torch.randn((3, 27, 2), dtype=torch.float64, device=device, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f, w: sparse_ops.sparse_conv(f, w, kmap), (feats, weight))
+    runs = [torch.autograd.grad(sparse_ops.sparse_conv(feats, weight, kmap).square().sum(), (feats, weight)) for _ in range(2)]
+    assert all(torch.equal(a, b) for a, b in zip(*runs))
+    torch.library.opcheck(torch.ops.attbev.sparse_conv, (feats, weight, kmap))
+    with pytest.raises(ValueError, match="weight must be"):
+        sparse_ops.sparse_conv(feats, weight[:, :26], kmap)
+
+
+def test_transpose_kernel_map():
+    kmap = torch.tensor([[0, -1, 2], [2, 0, -1]], dtype=torch.int32)  # [offset, output] -> input
+    assert sparse_ops.transpose_kernel_map(kmap, 3).tolist() == [[0, -1, 2], [1, -1, 0]]  # [offset, input] -> output

@@ -1,8 +1,9 @@
 """Sparse 3D convolution (spconv-like API) on Warp kernel maps and torch GEMMs.
 
-Convolution is output-stationary: for each kernel offset k (in a fixed order) the output
-rows gather their input row through the kernel map and add ``gathered @ W_k``. No scatter
-is needed in the forward, so its sum order is fixed (bit-identical run to run).
+Convolution is output-stationary (``attbev_warp.ops.sparse.sparse_conv``): for each kernel
+offset k, in a fixed order, the output rows gather their input row through the kernel map and
+add ``gathered @ W_k``; the backward does the same through the transposed map. No scatter-add
+anywhere, so outputs and gradients are bit-identical run to run.
 """
 
 from __future__ import annotations
@@ -73,12 +74,7 @@ class _SparseConv(nn.Module):
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         out_coords, out_shape, kmap = self._sites(x)
-        feats = torch.cat([x.features, x.features.new_zeros((1, self.in_channels))])  # row M: the missing input
-        rows = torch.where(kmap < 0, x.features.shape[0], kmap).long()
-        w = self.weight.reshape(self.out_channels, -1, self.in_channels).to(feats.dtype)
-        out = feats.new_zeros((out_coords.shape[0], self.out_channels))
-        for k in range(rows.shape[0]):
-            out = out + feats[rows[k]] @ w[:, k].T
+        out = sparse_ops.sparse_conv(x.features, self.weight.reshape(self.out_channels, -1, self.in_channels), kmap)
         if self.bias is not None:
             out = out + self.bias.to(out.dtype)
         return SparseTensor(out, out_coords, out_shape, x.batch_size, x.indice_dict)

@@ -111,3 +111,72 @@ def _kernel_map_op(
 @_kernel_map_op.register_fake
 def _(in_coords, out_coords, in_shape, kernel, stride, padding):
     return in_coords.new_empty((kernel[0] * kernel[1] * kernel[2], out_coords.shape[0]))
+
+
+def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor) -> Tensor:
+    """Convolve active sites through a kernel map: ``out[j] = sum_k features[kmap[k, j]] @ weight[:, k].T``.
+
+    Args:
+        features: [M_in, Cin] float; weight: [Cout, K, Cin]; kmap: int32 [K, M_out] (-1: no input).
+
+    Returns:
+        [M_out, Cout]. Differentiable in features and weight; forward and backward are gathers and
+        GEMMs in a fixed offset order, with no scatter-add, so results are bit-identical run to run.
+    """
+    _checks.tensor("features", features, ndim=2, dtypes=_checks.FLOAT_DTYPES)
+    _checks.tensor("weight", weight, ndim=3, dtypes=_checks.FLOAT_DTYPES, device=features.device)
+    _checks.tensor("kmap", kmap, ndim=2, dtypes=(torch.int32,), device=features.device)
+    if weight.shape[2] != features.shape[1] or weight.shape[1] != kmap.shape[0]:
+        raise ValueError(
+            f"weight must be [Cout, K, Cin] with K = kmap.shape[0] = {kmap.shape[0]} and Cin = features.shape[1] = "
+            f"{features.shape[1]}, got {list(weight.shape)}"
+        )
+    return torch.ops.attbev.sparse_conv(features, weight.to(features.dtype), kmap)
+
+
+def _gather_rows(x: Tensor, index: Tensor) -> Tensor:
+    """x[index] with -1 reading a zero row."""
+    padded = torch.cat([x, x.new_zeros((1, x.shape[1]))])
+    return padded[torch.where(index < 0, x.shape[0], index).long()]
+
+
+def _conv_through(x: Tensor, weight_k, index: Tensor, rows: int, cols: int) -> Tensor:
+    out = x.new_zeros((rows, cols))
+    for k in range(index.shape[0]):  # fixed offset order: a deterministic sum
+        out = out + _gather_rows(x, index[k]) @ weight_k(k)
+    return out
+
+
+@torch.library.custom_op("attbev::sparse_conv", mutates_args=())
+def _sparse_conv_op(features: Tensor, weight: Tensor, kmap: Tensor) -> Tensor:
+    return _conv_through(features, lambda k: weight[:, k].T, kmap, kmap.shape[1], weight.shape[0])
+
+
+@_sparse_conv_op.register_fake
+def _(features, weight, kmap):
+    return features.new_empty((kmap.shape[1], weight.shape[0]))
+
+
+def transpose_kernel_map(kmap: Tensor, num_inputs: int) -> Tensor:
+    """int32 [K, M_in]: the output j that input i reaches through offset k, or -1. For one offset each input
+    reaches at most one output, so this scatter has no collisions (deterministic)."""
+    tmap = torch.full((kmap.shape[0], num_inputs), -1, dtype=torch.int32, device=kmap.device)
+    k, j = (kmap >= 0).nonzero(as_tuple=True)
+    tmap[k, kmap[k, j].long()] = j.int()
+    return tmap
+
+
+def _sparse_conv_setup(ctx, inputs, output):
+    features, weight, kmap = inputs
+    ctx.save_for_backward(features, weight, kmap)
+
+
+def _sparse_conv_backward(ctx, grad_out):
+    features, weight, kmap = ctx.saved_tensors
+    tmap = transpose_kernel_map(kmap, features.shape[0])
+    grad_features = _conv_through(grad_out, lambda k: weight[:, k], tmap, features.shape[0], features.shape[1])
+    grad_weight = torch.stack([grad_out.T @ _gather_rows(features, kmap[k]) for k in range(kmap.shape[0])], dim=1)
+    return grad_features, grad_weight, None
+
+
+_sparse_conv_op.register_autograd(_sparse_conv_backward, setup_context=_sparse_conv_setup)

@@ -3,6 +3,6 @@
 Run them all with ``attbev bench ops [--device cuda]``; results are kept in bench/RESULTS.md.
 """
 
-from attbev_warp.bench import camera, cbam, voxel
+from attbev_warp.bench import camera, cbam, sparse, voxel
 
-FAMILIES = {"voxel": voxel.cases, "camera": camera.cases, "cbam": cbam.cases}
+FAMILIES = {"voxel": voxel.cases, "camera": camera.cases, "cbam": cbam.cases, "sparse": sparse.cases}

@@ -75,3 +75,24 @@ def test_cli_print_config(capsys):
     assert cli.main(["print-config", "--preset", "bevfusion", "--set", "num_proposals=100"]) == 0
     out = capsys.readouterr().out
     assert "num_proposals: 100" in out and "voxelization: hard" in out
+
+
+def test_mit_checkpoint_names_load():
+    from attbev_warp.models.checkpoint import MIT_DECODER, MIT_PREFIXES
+
+    src = build_model("bevfusion-tiny")
+    mit = {}
+    for name, value in src.state_dict().items():  # rename our keys to the MIT scheme, the inverse of the map
+        for old, new in MIT_PREFIXES:
+            if name.startswith(new):
+                name = old + name[len(new):]
+                break
+        for a, b in MIT_DECODER:
+            name = name.replace(b, a) if ".decoder." in name else name
+        mit[name] = value
+    assert "heads.object.decoder.0.multihead_attn.in_proj_weight" in mit and "encoders.lidar.backbone.conv_input.0.weight" in mit
+    dst = build_model("bevfusion-tiny")
+    report = load_bevfusion_checkpoint(dst, mit)
+    assert not report.missing and not report.unexpected
+    for k, v in src.state_dict().items():
+        assert torch.equal(dst.state_dict()[k], v), k

@@ -91,6 +91,40 @@ def _infer(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval(args: argparse.Namespace) -> int:
+    import time
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from attbev_warp.data.infos import collate
+    from attbev_warp.data.nuscenes import NuScenesDataset
+    from attbev_warp.eval import evaluate, format_report, to_nuscenes_results
+    from attbev_warp.models import build_model, load_bevfusion_checkpoint
+
+    torch.manual_seed(0)
+    model = build_model(_config(args)).eval().to(args.device)
+    if args.checkpoint:
+        load_bevfusion_checkpoint(model, args.checkpoint)
+    else:
+        print("no --checkpoint: the weights are random, so the metrics only show that the pipeline runs")
+    dataset = NuScenesDataset(args.dataroot, args.version, args.split, args.sweeps, model.cfg.image_size)
+    detections, samples = [], []
+    t0 = time.perf_counter()
+    for i in tqdm(range(len(dataset)), desc=f"{args.preset} on {args.split}", unit="sample"):
+        batch = collate([dataset[i]], args.device)
+        (det,) = model.predict(batch)
+        detections.append({k: v.cpu() for k, v in det._asdict().items()})
+        samples.append(batch["samples"][0])
+    seconds = time.perf_counter() - t0
+    print(f"{len(dataset)} samples in {seconds:.1f} s: {len(dataset) / seconds:.2f} samples/s (data loading included)")
+    out = Path(args.out)
+    report = evaluate(to_nuscenes_results(detections, samples), args.dataroot, args.version, args.split, out)
+    print(format_report(report), end="")
+    print(f"wrote {out / 'results_nusc.json'}, {out / 'report.md'}, {out / 'report.json'}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="attbev", description="AttBEV / BEVFusion with NVIDIA Warp kernels")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -116,6 +150,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--top", type=int, default=10, help="boxes to print")
     p.add_argument("--out", metavar="PATH", help="also write the detections as JSON")
     p.set_defaults(func=_infer)
+    p = sub.add_parser("eval", help="run a detector over a nuScenes split and evaluate it (nuscenes-devkit)")
+    p.add_argument("--dataroot", required=True)
+    p.add_argument("--version", default="v1.0-mini")
+    p.add_argument("--split", default="mini_val")
+    model_args(p)
+    p.add_argument("--checkpoint", help="mmdet3d BEVFusion weights (.pth); without it the weights are random")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--sweeps", type=int, default=9, help="earlier LiDAR sweeps added to each key frame")
+    p.add_argument("--out", default="eval_out", help="folder for results and reports")
+    p.set_defaults(func=_eval)
     args = parser.parse_args(argv)
     return args.func(args)
 

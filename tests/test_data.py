@@ -38,3 +38,39 @@ def test_missing_files_are_named(tmp_path):
     ds = InfoPklDataset(sample.INFO_FILE, tmp_path)
     with pytest.raises(FileNotFoundError, match="LIDAR_TOP.*does not exist under data_root"):
         ds[0]
+
+
+def test_nuscenes_dataset_on_synthetic(tmp_path):
+    pytest.importorskip("nuscenes")
+    from attbev_warp.data.nuscenes import NuScenesDataset
+    from attbev_warp.data.synthetic import build_synthetic_nuscenes
+
+    root = build_synthetic_nuscenes(tmp_path)
+    ds = NuScenesDataset(root, "v1.0-mini", "mini_val", image_size=(64, 176))
+    assert len(ds) == 12
+    item = ds[3]
+    assert item["images"].shape == (6, 3, 64, 176) and item["points"].shape[1] == 5
+    # 10 tracks + the far car; the car with no points is dropped.
+    assert item["gt_boxes"].shape == (11, 9) and sorted(set(item["gt_labels"].tolist())) == list(range(10))
+    # GT centres seen by CAM_FRONT project where the LiDAR -> image matrix says, inside the image.
+    centres = item["gt_boxes"][:, :3].astype(np.float64)
+    centres[:, 2] += item["gt_boxes"][:, 5] / 2
+    q = (item["lidar2image"][0] @ np.c_[centres, np.ones(len(centres))].T).T
+    front = q[:, 2] > 1
+    uv = q[front, :2] / q[front, 2:3]
+    assert front.any() and ((uv >= 0) & (uv < [1600, 900])).all(axis=1).any()
+    with pytest.raises(ValueError, match="unknown split"):
+        NuScenesDataset(root, "v1.0-mini", "nope")
+
+
+def test_cli_eval_on_synthetic(tmp_path, capsys):
+    pytest.importorskip("nuscenes")
+    from attbev_warp import cli
+    from attbev_warp.data.synthetic import build_synthetic_nuscenes
+
+    root = build_synthetic_nuscenes(tmp_path / "nusc")
+    out = tmp_path / "out"
+    assert cli.main(["eval", "--dataroot", str(root), "--preset", "attbev-tiny", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "samples/s" in text and "| NDS |" in text and "weights are random" in text
+    assert (out / "results_nusc.json").exists() and (out / "report.json").exists()

@@ -73,6 +73,18 @@ def test_time_image_aug(width: int, height: int, image_size) -> tuple[float, int
     return scale, (rw - w) // 2, rh - h
 
 
+def load_camera_image(path: str | Path, image_size) -> tuple[np.ndarray, list[list[float]]]:
+    """One camera image through BEVFusion's test pipeline: (float32 [3, H, W] normalised RGB, img_aug 4x4)."""
+    from PIL import Image
+
+    h, w = image_size
+    img = Image.open(path).convert("RGB")
+    scale, x0, y0 = test_time_image_aug(img.width, img.height, image_size)
+    img = img.resize((round(img.width * scale), round(img.height * scale)), Image.BICUBIC).crop((x0, y0, x0 + w, y0 + h))
+    pixels = ((np.asarray(img, dtype=np.float32) - IMAGE_MEAN) / IMAGE_STD).astype(np.float32)
+    return pixels.transpose(2, 0, 1), [[scale, 0, 0, -x0], [0, scale, 0, -y0], [0, 0, 1, 0], [0, 0, 0, 1]]
+
+
 class InfoPklDataset:
     """Samples of an mmdet3d v1.1 info file (test mode: no augmentation, key frame only).
 
@@ -103,19 +115,10 @@ class InfoPklDataset:
         return path
 
     def __getitem__(self, index: int) -> dict:
-        from PIL import Image
-
         s = self.samples[index]
         points = np.fromfile(self._file(s["lidar_points"]["lidar_path"]), dtype=np.float32).reshape(-1, s["lidar_points"]["num_pts_feats"])
         points = np.c_[points[:, :4], np.zeros(len(points), dtype=np.float32)]  # key frame: time lag 0
-        h, w = self.image_size
-        images, augs = [], []
-        for cam in CAMERAS:
-            img = Image.open(self._file(s["images"][cam]["img_path"])).convert("RGB")
-            scale, x0, y0 = test_time_image_aug(img.width, img.height, self.image_size)
-            img = img.resize((round(img.width * scale), round(img.height * scale)), Image.BICUBIC).crop((x0, y0, x0 + w, y0 + h))
-            images.append((np.asarray(img, dtype=np.float32) - IMAGE_MEAN) / IMAGE_STD)
-            augs.append([[scale, 0, 0, -x0], [0, scale, 0, -y0], [0, 0, 1, 0], [0, 0, 0, 1]])
+        images, augs = zip(*(load_camera_image(self._file(s["images"][cam]["img_path"]), self.image_size) for cam in CAMERAS))
         rig = camera_rig(s, CAMERAS)
         boxes, labels = [], []
         for inst in s["instances"]:
@@ -126,7 +129,7 @@ class InfoPklDataset:
             labels.append(self.label_map[inst["bbox_label_3d"]])
         return {
             "points": points,
-            "images": np.stack(images).transpose(0, 3, 1, 2).astype(np.float32),
+            "images": np.stack(images),
             "lidar2image": rig["lidar2image"],
             "camera_intrinsics": rig["cam2img"],
             "camera2lidar": rig["cam2lidar"],

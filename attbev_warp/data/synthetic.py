@@ -5,8 +5,9 @@
 0.5 s apart. Each scene has one track per detection class, moving or parked as its attribute says
 (so GT velocities exist), plus filter probes the devkit drops: a car with no LiDAR points and a
 car beyond the class range. The ego is parked at a non-trivial global pose and the LiDAR has a
-non-trivial mounting, so frame conversions are exercised. LiDAR sweeps (``.pcd.bin``: ground points
-and points inside every box) and a tiny map PNG are written too.
+non-trivial mounting, so frame conversions are exercised. LiDAR files (``.pcd.bin``: ground points
+and points inside every box), six 1600 x 900 camera images per sample (grey, each box drawn as
+its projected 2-D hull) and a tiny map PNG are written too.
 """
 
 from __future__ import annotations
@@ -41,6 +42,14 @@ EGO_TRANSLATION = (600.0, 1600.0, 0.0)
 EGO_YAW = 0.6
 LIDAR_TRANSLATION = (0.94, 0.0, 1.84)
 LIDAR_YAW = np.pi / 2  # nuScenes' LIDAR_TOP is mounted about 90 degrees from the ego x axis
+# Six cameras as nuScenes mounts them (heading in degrees from the ego x axis), 1600 x 900 pinhole.
+CAMERA_HEADINGS = {"CAM_FRONT": 0, "CAM_FRONT_RIGHT": -55, "CAM_FRONT_LEFT": 55, "CAM_BACK": 180,
+                   "CAM_BACK_LEFT": 110, "CAM_BACK_RIGHT": -110}
+CAMERA_TRANSLATION = (1.0, 0.0, 1.5)
+IMAGE_SIZE = (1600, 900)
+INTRINSIC = ((1266.0, 0.0, 800.0), (0.0, 1266.0, 450.0), (0.0, 0.0, 1.0))
+# Camera axes (x right, y down, z forward) in the ego frame of a camera looking along ego x.
+CAM_TO_FORWARD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
 def _token(*parts) -> str:
@@ -71,11 +80,34 @@ def _box_points(centre, yaw, wlh, rng, n=40) -> np.ndarray:
     return local @ _rot_z(yaw).T + centre
 
 
+def camera_to_ego(channel: str) -> np.ndarray:
+    """Rotation cam -> ego of a synthetic camera."""
+    return _rot_z(np.deg2rad(CAMERA_HEADINGS[channel])) @ CAM_TO_FORWARD
+
+
+def _render(path: Path, boxes_ego: list, channel: str) -> None:
+    """A grey image with each box drawn as the filled 2-D hull of its projected corners (far boxes first)."""
+    from PIL import Image, ImageDraw
+
+    img = Image.new("RGB", IMAGE_SIZE, (110, 110, 110))
+    draw = ImageDraw.Draw(img)
+    rot, k = camera_to_ego(channel), np.array(INTRINSIC)
+    for centre, yaw, wlh, colour in sorted(boxes_ego, key=lambda b: -np.linalg.norm(b[0])):
+        w, length, h = wlh
+        corners = np.array([[sx * length / 2, sy * w / 2, sz * h / 2] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        cam = (corners @ _rot_z(yaw).T + centre - np.array(CAMERA_TRANSLATION)) @ rot  # ego -> camera
+        if (cam[:, 2] < 0.5).any():
+            continue
+        uv = cam[:, :2] / cam[:, 2:3] * np.diag(k)[:2] + k[:2, 2]
+        draw.rectangle([*uv.min(0).tolist(), *uv.max(0).tolist()], fill=colour)
+    img.save(path, quality=90)
+
+
 def build_synthetic_nuscenes(root: str | Path, seed: int = 0) -> Path:
     """Write the dataset under ``root`` (see module doc) and return ``root``; version ``v1.0-mini``."""
     root = Path(root)
     meta = root / "v1.0-mini"
-    for d in (meta, root / "maps", root / "samples" / "LIDAR_TOP"):
+    for d in (meta, root / "maps", root / "samples" / "LIDAR_TOP", *(root / "samples" / c for c in CAMERA_HEADINGS)):
         d.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     tables = {name: [] for name in ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor",
@@ -91,6 +123,16 @@ def build_synthetic_nuscenes(root: str | Path, seed: int = 0) -> Path:
     calib = _token("calibrated_sensor", "LIDAR_TOP")
     tables["calibrated_sensor"] = [{"token": calib, "sensor_token": lidar, "translation": list(LIDAR_TRANSLATION),
                                     "rotation": _quat_z(LIDAR_YAW), "camera_intrinsic": []}]
+    from pyquaternion import Quaternion
+
+    for channel in CAMERA_HEADINGS:
+        sensor = _token("sensor", channel)
+        tables["sensor"].append({"token": sensor, "channel": channel, "modality": "camera"})
+        tables["calibrated_sensor"].append({
+            "token": _token("calibrated_sensor", channel), "sensor_token": sensor,
+            "translation": list(CAMERA_TRANSLATION), "rotation": [float(v) for v in Quaternion(matrix=camera_to_ego(channel)).elements],
+            "camera_intrinsic": [list(r) for r in INTRINSIC],
+        })
     ego_rot, ego_t = _rot_z(EGO_YAW), np.array(EGO_TRANSLATION)
     lidar_rot, lidar_t = _rot_z(LIDAR_YAW), np.array(LIDAR_TRANSLATION)
     logs = []
@@ -122,12 +164,14 @@ def build_synthetic_nuscenes(root: str | Path, seed: int = 0) -> Path:
                                      "prev": sample_tokens[i - 1] if i else "",
                                      "next": sample_tokens[i + 1] if i + 1 < SAMPLES_PER_SCENE else ""})
             cloud = [np.c_[rng.uniform(-40, 40, (2000, 2)), np.full(2000, -LIDAR_TRANSLATION[2])]]  # ground, LiDAR frame
+            drawn = []
             for inst, ann, attr, speed, wlh, radius, bearing, pts in instances:
                 heading = bearing + np.pi / 2  # tracks move tangentially around the ego
                 centre_ego = np.array([radius * np.cos(bearing), radius * np.sin(bearing), wlh[2] / 2])
                 centre_ego[:2] += speed * i * SAMPLE_INTERVAL_US / 1e6 * np.array([np.cos(heading), np.sin(heading)])
                 centre = ego_rot @ centre_ego + ego_t
                 yaw_global = heading + EGO_YAW
+                drawn.append((centre_ego, heading, wlh, tuple(int(c) for c in rng.integers(0, 255, 3))))
                 n_pts = 40 if pts is None else pts
                 if n_pts:
                     box_lidar = lidar_rot.T @ (centre_ego - lidar_t)
@@ -150,6 +194,16 @@ def build_synthetic_nuscenes(root: str | Path, seed: int = 0) -> Path:
                 "prev": _token("sample_data", scene, i - 1) if i else "",
                 "next": _token("sample_data", scene, i + 1) if i + 1 < SAMPLES_PER_SCENE else "",
             })
+            for channel in CAMERA_HEADINGS:
+                image = f"samples/{channel}/{scene}__{channel}__{t_us}.jpg"
+                _render(root / image, drawn, channel)
+                tables["sample_data"].append({
+                    "token": _token("sample_data", scene, channel, i), "sample_token": sample, "ego_pose_token": pose,
+                    "calibrated_sensor_token": _token("calibrated_sensor", channel), "is_key_frame": True,
+                    "filename": image, "fileformat": "jpg", "width": IMAGE_SIZE[0], "height": IMAGE_SIZE[1],
+                    "timestamp": t_us, "prev": _token("sample_data", scene, channel, i - 1) if i else "",
+                    "next": _token("sample_data", scene, channel, i + 1) if i + 1 < SAMPLES_PER_SCENE else "",
+                })
     _png(root / "maps" / "synthetic.png")
     tables["map"] = [{"token": _token("map"), "log_tokens": logs, "category": "semantic_prior", "filename": "maps/synthetic.png"}]
     for name, rows in tables.items():

@@ -1,0 +1,1 @@
+"""Training pieces: TransFusionHead targets, assignment and losses (the trainer itself comes later)."""

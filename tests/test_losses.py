@@ -1,0 +1,67 @@
+import math
+
+import pytest
+import torch
+
+from attbev_warp.train import losses
+
+
+def box(x, y, zb=0.0, dx=4.0, dy=2.0, dz=1.5, yaw=0.0, vx=0.0, vy=0.0):
+    return [x, y, zb, dx, dy, dz, yaw, vx, vy]
+
+
+def test_iou():
+    a = torch.tensor([box(0, 0), box(0, 0, dx=2, dy=2), box(10, 0)], dtype=torch.float64)
+    b = torch.tensor([box(0, 0), box(0, 0, dx=2, dy=2, yaw=math.pi / 2), box(2, 0), box(0, 0, zb=0.75)], dtype=torch.float64)
+    iou = losses.iou_3d(a, b)
+    assert iou[0, 0] == pytest.approx(1.0) and iou[1, 1] == pytest.approx(1.0)  # a square rotated 90 degrees is itself
+    assert iou[0, 2] == pytest.approx(1 / 3)  # half of each box overlaps
+    assert iou[0, 3] == pytest.approx(1 / 3)  # half the height overlaps
+    assert iou[2].abs().max() == 0
+
+
+def test_heatmap_targets_layout_and_peaks():
+    boxes = torch.tensor([box(-54 + 0.6 * 10.5, -54 + 0.6 * 3.5)])
+    target = losses.heatmap_targets(boxes, torch.tensor([4]), (180, 180))
+    assert target.shape == (10, 180, 180) and target[4, 10, 3] == 1.0  # rows = x, columns = y
+    assert target[4].sum() > 1 and target[[0, 1, 2, 3, 5, 6, 7, 8, 9]].abs().max() == 0
+    assert torch.allclose(target[4, 10, 1:6], target[4, 10, 1:6].flip(0))  # symmetric around the peak
+    r = losses.gaussian_radius(4 / 0.6, 2 / 0.6)
+    assert 0 < r < 4
+
+
+def test_focal_losses():
+    target = torch.zeros(1, 4, 4)
+    target[0, 1, 1] = 1.0
+    good, bad = target.clamp(1e-4, 1 - 1e-4), 1 - target
+    assert losses.gaussian_focal_loss(good, target) < 1e-3 < losses.gaussian_focal_loss(bad, target)
+    logits, labels = torch.tensor([[2.0, -1.0]]), torch.tensor([0])
+    p = torch.sigmoid(logits[0])
+    want = -0.25 * (1 - p[0]) ** 2 * torch.log(p[0]) - 0.75 * p[1] ** 2 * torch.log(1 - p[1])
+    assert losses.sigmoid_focal_loss(logits, labels, 2) == pytest.approx(float(want), rel=1e-5)
+    assert losses.sigmoid_focal_loss(logits, torch.tensor([2]), 2) > 0  # background: both classes negative
+
+
+def test_assignment_recovers_the_permutation():
+    gt = torch.tensor([box(0, 0), box(10, 5, dx=1, dy=1), box(-20, 3, yaw=1.0)])
+    gt_labels = torch.tensor([0, 8, 1])
+    perm = torch.tensor([2, 0, 1, 3])
+    preds = torch.cat([gt, torch.tensor([box(40, 40)])])[perm]
+    logits = torch.full((4, 10), -4.0)
+    logits[torch.arange(3), torch.cat([gt_labels, torch.tensor([0])])[perm][:3]] = 4.0
+    rows, cols = losses.assign(logits, preds, gt, gt_labels)
+    assert sorted(zip(cols.tolist(), rows.tolist())) == [(0, 1), (1, 2), (2, 0)]
+    assert losses.assign(logits, preds, gt[:0], gt_labels[:0])[0].numel() == 0
+
+
+def test_encode_boxes():
+    enc = losses.encode_boxes(torch.tensor([box(0.6, -53.4, zb=1.0, dz=2.0, yaw=math.pi / 2, vx=3.0)]))
+    assert enc[0].tolist() == pytest.approx([91.0, 1.0, 2.0, math.log(4), math.log(2), math.log(2), 1.0, 0.0, 3.0, 0.0], abs=1e-5)
+
+
+def test_box_l1_loss_weights_velocity_and_ignores_negatives():
+    pred, target = torch.zeros(3, 10), torch.ones(3, 10)
+    positive = torch.tensor([True, False, True])
+    # per positive query: 8 * 1 + 2 * 0.2 = 8.4; two positives, divided by 2, times 0.25
+    assert losses.box_l1_loss(pred, target, positive) == pytest.approx(8.4 * 0.25)
+    assert losses.box_l1_loss(pred, target, torch.zeros(3, dtype=torch.bool)) == 0

@@ -65,3 +65,24 @@ def test_box_l1_loss_weights_velocity_and_ignores_negatives():
     # per positive query: 8 * 1 + 2 * 0.2 = 8.4; two positives, divided by 2, times 0.25
     assert losses.box_l1_loss(pred, target, positive) == pytest.approx(8.4 * 0.25)
     assert losses.box_l1_loss(pred, target, torch.zeros(3, dtype=torch.bool)) == 0
+
+
+def test_training_steps_on_the_bundled_frame_lower_the_loss():
+    """A few AdamW steps of the tiny preset on the real frame and its GT: the total loss goes down."""
+    from attbev_warp.data import sample
+    from attbev_warp.models import build_model
+
+    torch.manual_seed(0)
+    model = build_model("attbev-tiny").train()
+    batch = sample.sample_batch(model.cfg.image_size)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=0.01)
+    history = []
+    for _ in range(6):
+        terms = losses.head_loss(model.bbox_head, model(batch), batch["gt_boxes"], batch["gt_labels"])
+        loss = sum(terms.values())
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 35)
+        opt.step()
+        history.append(float(loss.detach()))
+    assert all(math.isfinite(v) for v in history) and history[-1] < 0.8 * history[0], history

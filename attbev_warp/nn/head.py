@@ -182,18 +182,22 @@ class TransFusionHead(nn.Module):
         preds["dense_heatmap"] = dense
         return preds
 
-    def decode(self, preds: dict[str, Tensor]) -> list[Detections]:
-        """TransFusionBBoxCoder.decode with filtering: boxes inside post_center_range, no threshold, no NMS."""
-        one_hot = F.one_hot(preds["query_labels"], self.num_classes).permute(0, 2, 1)
-        scores = preds["heatmap"].sigmoid() * preds["query_heatmap_score"] * one_hot
-        score, label = scores.max(dim=1)
+    def decode_boxes(self, preds: dict[str, Tensor]) -> Tensor:
+        """[B, Q, 9] LiDAR-frame boxes (x, y, z_bottom, dx, dy, dz, yaw, vx, vy) of every query, unfiltered."""
         center = preds["center"]
         x = center[:, 0] * self.out_size_factor * self.voxel_size[0] + self.pc_range[0]
         y = center[:, 1] * self.out_size_factor * self.voxel_size[1] + self.pc_range[1]
         dims = preds["dim"].exp()
         z = preds["height"][:, 0] - dims[:, 2] * 0.5
         yaw = torch.atan2(preds["rot"][:, 0], preds["rot"][:, 1])
-        boxes = torch.stack([x, y, z, dims[:, 0], dims[:, 1], dims[:, 2], yaw, preds["vel"][:, 0], preds["vel"][:, 1]], -1)
+        return torch.stack([x, y, z, dims[:, 0], dims[:, 1], dims[:, 2], yaw, preds["vel"][:, 0], preds["vel"][:, 1]], -1)
+
+    def decode(self, preds: dict[str, Tensor]) -> list[Detections]:
+        """TransFusionBBoxCoder.decode with filtering: boxes inside post_center_range, no threshold, no NMS."""
+        one_hot = F.one_hot(preds["query_labels"], self.num_classes).permute(0, 2, 1)
+        scores = preds["heatmap"].sigmoid() * preds["query_heatmap_score"] * one_hot
+        score, label = scores.max(dim=1)
+        boxes = self.decode_boxes(preds)
         lo = torch.tensor(self.post_center_range[:3], device=boxes.device)
         hi = torch.tensor(self.post_center_range[3:], device=boxes.device)
         out = []

@@ -145,3 +145,35 @@ def box_l1_loss(pred: Tensor, target: Tensor, positive: Tensor, weight: float = 
     """L1 over encoded boxes [Q, 10] of the positive (matched) queries, code-weighted, / max(#positives, 1) * weight."""
     w = torch.tensor(CODE_WEIGHTS, dtype=pred.dtype, device=pred.device) * positive[:, None].to(pred.dtype)
     return (pred - target).abs().mul(w).sum() / positive.sum().clamp(min=1) * weight
+
+
+def head_loss(head, preds: dict[str, Tensor], gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> dict[str, Tensor]:
+    """TransFusionHead's training losses (spec §6) for a batch: heatmap, classification and box terms.
+
+    ``head`` supplies the grid geometry; ``preds`` is its forward output; GT per sample in the LiDAR frame.
+    """
+    cell = (head.out_size_factor * head.voxel_size[0], head.out_size_factor * head.voxel_size[1])
+    grid = tuple(preds["dense_heatmap"].shape[2:])
+    pc_size = (grid[0] * cell[0], grid[1] * cell[1])
+    boxes = head.decode_boxes(preds)
+    encoded = torch.cat([preds[k] for k in ("center", "height", "dim", "rot", "vel")], dim=1).transpose(1, 2)  # [B, Q, 10]
+    logits = preds["heatmap"].transpose(1, 2)  # [B, Q, classes]
+    cls, box, num_pos = logits.new_zeros(()), logits.new_zeros(()), 0
+    targets = []
+    for b, (gtb, gtl) in enumerate(zip(gt_boxes, gt_labels)):
+        targets.append(heatmap_targets(gtb, gtl, grid, head.num_classes, cell, head.pc_range))
+        rows, cols = assign(logits[b], boxes[b], gtb, gtl, pc_size)
+        labels = torch.full((logits.shape[1],), head.num_classes, dtype=torch.long, device=logits.device)
+        labels[rows.to(labels.device)] = gtl[cols].to(labels.device)
+        positive = labels < head.num_classes
+        target = torch.zeros_like(encoded[b])
+        target[rows] = encode_boxes(gtb[cols].to(encoded), cell, head.pc_range)
+        cls = cls + sigmoid_focal_loss(logits[b], labels, head.num_classes)
+        box = box + box_l1_loss(encoded[b], target, positive) * max(int(positive.sum()), 1)
+        num_pos += int(positive.sum())
+    heat = torch.stack(targets).to(preds["dense_heatmap"])
+    return {
+        "loss_heatmap": gaussian_focal_loss(preds["dense_heatmap"].sigmoid(), heat),
+        "loss_cls": cls / max(num_pos, 1),
+        "loss_bbox": box / max(num_pos, 1),
+    }

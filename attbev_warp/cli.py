@@ -125,6 +125,30 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from attbev_warp.data import sample
+    from attbev_warp.data.infos import InfoPklDataset
+    from attbev_warp.data.nuscenes import NuScenesDataset
+    from attbev_warp.models import build_model, load_bevfusion_checkpoint
+    from attbev_warp.train.trainer import TrainConfig, Trainer
+
+    torch.manual_seed(args.seed)
+    model = build_model(_config(args))
+    if args.init:
+        report = load_bevfusion_checkpoint(model, args.init, strict=False)
+        print(f"initialised from {args.init}: {len(report.missing)} keys fresh, {len(report.unexpected)} unused")
+    size = model.cfg.image_size
+    if args.dataroot:
+        dataset = NuScenesDataset(args.dataroot, args.version, args.split, args.sweeps, size)
+    else:
+        print("no --dataroot: training on the bundled frame (a smoke test, not a training run)")
+        dataset = InfoPklDataset(sample.INFO_FILE, sample.SAMPLE_DIR, size)
+    cfg = TrainConfig(lr=args.lr, steps=args.steps, warmup_steps=min(args.warmup, args.steps), amp=args.amp,
+                      seed=args.seed, log_every=args.log_every, checkpoint_every=args.checkpoint_every)
+    Trainer(model, dataset, cfg, args.device).train(args.out, resume=args.resume)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="attbev", description="AttBEV / BEVFusion with NVIDIA Warp kernels")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -160,6 +184,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sweeps", type=int, default=9, help="earlier LiDAR sweeps added to each key frame")
     p.add_argument("--out", default="eval_out", help="folder for results and reports")
     p.set_defaults(func=_eval)
+    p = sub.add_parser("train", help="train a detector (single process), checkpointing to --out/last.pth")
+    model_args(p)
+    p.add_argument("--dataroot", help="nuScenes root; without it the bundled frame is used (smoke test)")
+    p.add_argument("--version", default="v1.0-mini")
+    p.add_argument("--split", default="mini_train")
+    p.add_argument("--sweeps", type=int, default=9)
+    p.add_argument("--init", help="initialise from a BEVFusion checkpoint (non-strict)")
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--lr", type=float, default=2e-4)
+    p.add_argument("--warmup", type=int, default=100)
+    p.add_argument("--amp", default="none", choices=["none", "bf16", "fp16"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--checkpoint-every", type=int, default=100)
+    p.add_argument("--out", default="train_out")
+    p.add_argument("--resume", action="store_true", help="continue from --out/last.pth")
+    p.set_defaults(func=_train)
     args = parser.parse_args(argv)
     return args.func(args)
 

@@ -86,3 +86,31 @@ def test_training_steps_on_the_bundled_frame_lower_the_loss():
         opt.step()
         history.append(float(loss.detach()))
     assert all(math.isfinite(v) for v in history) and history[-1] < 0.8 * history[0], history
+
+
+def test_trainer_checkpoints_atomically_and_resumes_exactly(tmp_path):
+    from attbev_warp.data import sample
+    from attbev_warp.data.infos import InfoPklDataset
+    from attbev_warp.models import build_model
+    from attbev_warp.train.trainer import TrainConfig, Trainer
+
+    ds = InfoPklDataset(sample.INFO_FILE, sample.SAMPLE_DIR, (64, 176))
+    cfg = dict(lr=1e-3, warmup_steps=2, checkpoint_every=2, log_every=100)
+    torch.manual_seed(0)
+    full = Trainer(build_model("attbev-tiny"), ds, TrainConfig(steps=4, **cfg)).train(tmp_path / "a", log=lambda _: None)
+    torch.manual_seed(0)
+    Trainer(build_model("attbev-tiny"), ds, TrainConfig(steps=2, **cfg)).train(tmp_path / "b", log=lambda _: None)
+    assert (tmp_path / "b" / "last.pth").exists() and not list((tmp_path / "b").glob("last.pth.*"))  # no temp left
+    torch.manual_seed(123)  # a different model init: resume must overwrite everything
+    resumed = Trainer(build_model("attbev-tiny"), ds, TrainConfig(steps=4, **cfg))
+    rest = resumed.train(tmp_path / "b", resume=True, log=lambda _: None)
+    assert resumed.step == 4 and [h["loss"] for h in rest] == [h["loss"] for h in full[2:]]
+    assert full[-1]["loss"] < full[0]["loss"]
+
+
+def test_lr_schedule():
+    from attbev_warp.train.trainer import TrainConfig, lr_factor
+
+    cfg = TrainConfig(steps=100, warmup_steps=10, min_lr_ratio=0.01)
+    assert lr_factor(0, cfg) == pytest.approx(0.1) and lr_factor(9, cfg) == pytest.approx(1.0)
+    assert lr_factor(100, cfg) == pytest.approx(0.01) and 0.01 < lr_factor(55, cfg) < 1.0

@@ -121,3 +121,12 @@ def test_cli_infer_on_the_bundled_frame(tmp_path, capsys):
     assert "weights are random" in out and "ca9a282c9e77460f8360f564131a8af5" in out
     det = json.loads(path.read_text())
     assert len(det["boxes"]) == len(det["scores"]) == len(det["labels"]) > 0 and len(det["boxes"][0]) == 9
+
+
+def test_cli_train_smoke_and_resume(tmp_path, capsys):
+    args = ["train", "--preset", "attbev-tiny", "--steps", "2", "--warmup", "1", "--log-every", "1", "--out", str(tmp_path)]
+    assert cli.main(args) == 0
+    assert (tmp_path / "last.pth").exists() and "step 2/2" in capsys.readouterr().out
+    assert cli.main(args[:3] + ["--steps", "3"] + args[5:] + ["--resume"]) == 0
+    out = capsys.readouterr().out
+    assert "resumed from" in out and "at step 2" in out and "step 3/3" in out

@@ -1,0 +1,135 @@
+"""A single-process trainer: AdamW, gradient clipping, warm-up + cosine schedule, AMP, atomic checkpoints, exact resume.
+
+Multi-GPU (torchrun + DistributedDataParallel) is not built yet.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from attbev_warp.data.infos import collate
+from attbev_warp.models import BEVFusion
+from attbev_warp.train.losses import head_loss
+
+
+@dataclass
+class TrainConfig:
+    lr: float = 2e-4
+    weight_decay: float = 0.01
+    grad_clip: float = 35.0
+    steps: int = 1000
+    warmup_steps: int = 100
+    min_lr_ratio: float = 1e-3
+    amp: str = "none"  # "none", "bf16" or "fp16" (fp16 uses a GradScaler; CUDA only)
+    seed: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 100
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up then cosine decay to min_lr_ratio."""
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
+    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def _rng_state() -> dict:
+    """RNG states as tensors and plain lists, so checkpoints load with ``weights_only=True``."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    version, internal, gauss = random.getstate()
+    return {"torch": torch.get_rng_state(), "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached],
+            "python": [version, list(internal), gauss]}
+
+
+def _set_rng_state(rng: dict) -> None:
+    torch.set_rng_state(rng["torch"])
+    kind, keys, pos, has_gauss, cached = rng["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+    version, internal, gauss = rng["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+def save_checkpoint(path: str | Path, state: dict) -> None:
+    """Write atomically: a temporary file in the same folder, then a rename (no half-written checkpoints)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".")
+    os.close(fd)
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+class Trainer:
+    """``Trainer(model, dataset, cfg).train(out_dir)``: steps over the dataset in order (one sample a step),
+    resumable from ``out_dir/last.pth`` with the model, optimizer, scheduler, step and RNG states."""
+
+    def __init__(self, model: BEVFusion, dataset, cfg: TrainConfig, device="cpu"):
+        if cfg.amp not in ("none", "bf16", "fp16"):
+            raise ValueError(f"amp must be 'none', 'bf16' or 'fp16', got {cfg.amp!r}")
+        self.model, self.dataset, self.cfg, self.device = model.to(device), dataset, cfg, torch.device(device)
+        self.optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: lr_factor(s, cfg))
+        self.scaler = torch.amp.GradScaler(enabled=cfg.amp == "fp16" and self.device.type == "cuda")
+        self.step = 0
+        random.seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+
+    def state(self) -> dict:
+        return {
+            "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(), "step": self.step,
+            "train_config": asdict(self.cfg), "model_config": self.model.cfg.to_dict(),
+            "rng": _rng_state(),
+        }
+
+    def load(self, path: str | Path) -> None:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        self.step = state["step"]
+        _set_rng_state(state["rng"])
+
+    def train_step(self) -> dict[str, float]:
+        batch = collate([self.dataset[self.step % len(self.dataset)]], self.device)
+        dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.cfg.amp)
+        self.model.train()
+        with torch.autocast(self.device.type, dtype=dtype, enabled=dtype is not None):
+            terms = head_loss(self.model.bbox_head, self.model(batch), batch["gt_boxes"], batch["gt_labels"])
+            loss = sum(terms.values())
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.unscale_(self.optimizer)
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        self.step += 1
+        return {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in terms.items()}}
+
+    def train(self, out_dir: str | Path, resume: bool = False, log=print) -> list[dict[str, float]]:
+        out = Path(out_dir)
+        if resume and (out / "last.pth").exists():
+            self.load(out / "last.pth")
+            log(f"resumed from {out / 'last.pth'} at step {self.step}")
+        history = []
+        while self.step < self.cfg.steps:
+            terms = self.train_step()
+            history.append(terms)
+            if self.step % self.cfg.log_every == 0 or self.step == self.cfg.steps:
+                log(f"step {self.step}/{self.cfg.steps} lr {self.scheduler.get_last_lr()[0]:.2e} "
+                    + " ".join(f"{k} {v:.4f}" for k, v in terms.items()))
+            if self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps:
+                save_checkpoint(out / "last.pth", self.state())
+        return history

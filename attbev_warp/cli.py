@@ -132,6 +132,14 @@ def _train(args: argparse.Namespace) -> int:
     from attbev_warp.models import build_model, load_bevfusion_checkpoint
     from attbev_warp.train.trainer import TrainConfig, Trainer
 
+    import os
+
+    device = args.device
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # launched by torchrun: one process per device
+        if device.startswith("cuda"):
+            device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+            torch.cuda.set_device(device)
+        torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
     torch.manual_seed(args.seed)
     model = build_model(_config(args))
     if args.init:
@@ -145,7 +153,9 @@ def _train(args: argparse.Namespace) -> int:
         dataset = InfoPklDataset(sample.INFO_FILE, sample.SAMPLE_DIR, size)
     cfg = TrainConfig(lr=args.lr, steps=args.steps, warmup_steps=min(args.warmup, args.steps), amp=args.amp,
                       seed=args.seed, log_every=args.log_every, checkpoint_every=args.checkpoint_every)
-    Trainer(model, dataset, cfg, args.device).train(args.out, resume=args.resume)
+    Trainer(model, dataset, cfg, device).train(args.out, resume=args.resume)
+    if torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()
     return 0
 
 
@@ -184,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sweeps", type=int, default=9, help="earlier LiDAR sweeps added to each key frame")
     p.add_argument("--out", default="eval_out", help="folder for results and reports")
     p.set_defaults(func=_eval)
-    p = sub.add_parser("train", help="train a detector (single process), checkpointing to --out/last.pth")
+    p = sub.add_parser("train", help="train a detector (torchrun for several processes), checkpointing to --out/last.pth")
     model_args(p)
     p.add_argument("--dataroot", help="nuScenes root; without it the bundled frame is used (smoke test)")
     p.add_argument("--version", default="v1.0-mini")

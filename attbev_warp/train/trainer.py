@@ -1,6 +1,8 @@
-"""A single-process trainer: AdamW, gradient clipping, warm-up + cosine schedule, AMP, atomic checkpoints, exact resume.
+"""The trainer: AdamW, gradient clipping, warm-up + cosine schedule, AMP, atomic checkpoints, exact resume.
 
-Multi-GPU (torchrun + DistributedDataParallel) is not built yet.
+Under ``torchrun`` (or any initialised ``torch.distributed`` process group) the model is wrapped in
+DistributedDataParallel: rank r trains on samples r, r + world, ... of each round, gradients are
+all-reduced, and only rank 0 logs and writes checkpoints.
 """
 
 from __future__ import annotations
@@ -76,6 +78,12 @@ class Trainer:
         if cfg.amp not in ("none", "bf16", "fp16"):
             raise ValueError(f"amp must be 'none', 'bf16' or 'fp16', got {cfg.amp!r}")
         self.model, self.dataset, self.cfg, self.device = model.to(device), dataset, cfg, torch.device(device)
+        dist = torch.distributed
+        self.rank, self.world = (dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized() else (0, 1)
+        self.net = model
+        if self.world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.net = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
         self.optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: lr_factor(s, cfg))
         self.scaler = torch.amp.GradScaler(enabled=cfg.amp == "fp16" and self.device.type == "cuda")
@@ -102,11 +110,11 @@ class Trainer:
         _set_rng_state(state["rng"])
 
     def train_step(self) -> dict[str, float]:
-        batch = collate([self.dataset[self.step % len(self.dataset)]], self.device)
+        batch = collate([self.dataset[(self.step * self.world + self.rank) % len(self.dataset)]], self.device)
         dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.cfg.amp)
         self.model.train()
         with torch.autocast(self.device.type, dtype=dtype, enabled=dtype is not None):
-            terms = head_loss(self.model.bbox_head, self.model(batch), batch["gt_boxes"], batch["gt_labels"])
+            terms = head_loss(self.model.bbox_head, self.net(batch), batch["gt_boxes"], batch["gt_labels"])
             loss = sum(terms.values())
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
@@ -127,9 +135,9 @@ class Trainer:
         while self.step < self.cfg.steps:
             terms = self.train_step()
             history.append(terms)
-            if self.step % self.cfg.log_every == 0 or self.step == self.cfg.steps:
+            if self.rank == 0 and (self.step % self.cfg.log_every == 0 or self.step == self.cfg.steps):
                 log(f"step {self.step}/{self.cfg.steps} lr {self.scheduler.get_last_lr()[0]:.2e} "
                     + " ".join(f"{k} {v:.4f}" for k, v in terms.items()))
-            if self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps:
+            if self.rank == 0 and (self.step % self.cfg.checkpoint_every == 0 or self.step == self.cfg.steps):
                 save_checkpoint(out / "last.pth", self.state())
         return history

@@ -14,7 +14,7 @@ from torch.nn import functional as F
 
 from attbev_warp import ops
 from attbev_warp.nn.layers import ConvModule
-from attbev_warp.ops.camera import frustum_values
+from attbev_warp.ops.camera import frustum_grid
 
 
 class GeneralizedLSSFPN(nn.Module):
@@ -83,10 +83,8 @@ class DepthLSSTransform(nn.Module):
         self.dx = nn.Parameter(bounds[:, 2].clone(), requires_grad=False)
         self.bx = nn.Parameter(bounds[:, 0] + bounds[:, 2] / 2, requires_grad=False)
         self.nx = nn.Parameter(((bounds[:, 1] - bounds[:, 0]) / bounds[:, 2]).round().long(), requires_grad=False)
-        us, vs, ds = frustum_values(self.image_size, self.feature_size, self.dbound)
-        d, h, w = len(ds), len(vs), len(us)
-        frustum = torch.stack([us.view(1, 1, w).expand(d, h, w), vs.view(1, h, 1).expand(d, h, w), ds.view(d, 1, 1).expand(d, h, w)], -1)
-        self.frustum = nn.Parameter(frustum, requires_grad=False)
+        self.frustum = nn.Parameter(frustum_grid(self.image_size, self.feature_size, self.dbound), requires_grad=False)
+        d = self.frustum.shape[0]
         self.depth_bins, self.out_channels = d, out_channels
         self.dtransform = nn.Sequential(
             *_conv_bn_relu(1, 8, 1), *_conv_bn_relu(8, 32, 5, stride=4), *_conv_bn_relu(32, 64, 5, stride=2)

@@ -44,6 +44,13 @@ def frustum_values(image_size, feature_size, dbound, device=None) -> tuple[Tenso
     )
 
 
+def frustum_grid(image_size, feature_size, dbound, device=None) -> Tensor:
+    """float32 [D, fH, fW, 3]: BEVFusion's frustum, last dim (u, v, d) (its ``create_frustum``)."""
+    us, vs, ds = frustum_values(image_size, feature_size, dbound, device)
+    d, h, w = ds.shape[0], vs.shape[0], us.shape[0]
+    return torch.stack([us.view(1, 1, w).expand(d, h, w), vs.view(1, h, 1).expand(d, h, w), ds.view(d, 1, 1).expand(d, h, w)], -1)
+
+
 def frustum_geometry(
     cam2lidar: Tensor,
     camera_intrinsics: Tensor,
@@ -141,16 +148,11 @@ def frustum_geometry_reference(
     dbound: Sequence[float] = (1.0, 60.0, 0.5),
 ) -> Tensor:
     """BEVFusion's get_geometry step by step, in the inputs' dtype (use float64 for a tight reference)."""
-    dt = cam2lidar.dtype
-    us, vs, ds = (t.to(dt) for t in frustum_values(image_size, feature_size, dbound, cam2lidar.device))
-    d, h, w = ds.shape[0], vs.shape[0], us.shape[0]
-    frustum = torch.stack(
-        [us.view(1, 1, w).expand(d, h, w), vs.view(1, h, 1).expand(d, h, w), ds.view(d, 1, 1).expand(d, h, w)], -1
-    )
+    frustum = frustum_grid(image_size, feature_size, dbound, cam2lidar.device).to(cam2lidar.dtype)
     p = frustum[None, None] - img_aug[:, :, None, None, None, :3, 3]
     p = (torch.inverse(img_aug[:, :, :3, :3])[:, :, None, None, None] @ p[..., None])[..., 0]
     p = torch.cat([p[..., :2] * p[..., 2:3], p[..., 2:3]], -1)
-    combine = cam2lidar[..., :3, :3] @ torch.inverse(camera_intrinsics[..., :3, :3].to(dt))
+    combine = cam2lidar[..., :3, :3] @ torch.inverse(camera_intrinsics[..., :3, :3].to(cam2lidar.dtype))
     p = (combine[:, :, None, None, None] @ p[..., None])[..., 0] + cam2lidar[:, :, None, None, None, :3, 3]
     p = (lidar_aug[:, None, None, None, None, :3, :3] @ p[..., None])[..., 0] + lidar_aug[:, None, None, None, None, :3, 3]
     return p

@@ -13,8 +13,7 @@ import torch
 def _bench_ops(args: argparse.Namespace) -> int:
     from attbev_warp.bench import FAMILIES, harness
 
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        print("attbev bench ops: --device cuda asked for, but torch sees no CUDA device", file=sys.stderr)
+    if _no_cuda(args, "bench ops"):
         return 2
     device = torch.device(args.device)
     families = args.family or sorted(FAMILIES)
@@ -47,6 +46,27 @@ def _config(args: argparse.Namespace):
     return cfg.override(args.set or [])
 
 
+def _model(args: argparse.Namespace, what: str):
+    """The eval-mode model of --config/--preset/--set on --device, with --checkpoint loaded (or a warning)."""
+    from attbev_warp.models import build_model, load_bevfusion_checkpoint
+
+    torch.manual_seed(0)
+    model = build_model(_config(args)).eval().to(args.device)
+    if args.checkpoint:
+        report = load_bevfusion_checkpoint(model, args.checkpoint)
+        print(f"loaded {args.checkpoint}: {len(report.missing)} keys left fresh, {len(report.converted)} converted")
+    else:
+        print(f"no --checkpoint: the weights are random, so {what}")
+    return model
+
+
+def _no_cuda(args: argparse.Namespace, command: str) -> bool:
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        print(f"attbev {command}: --device cuda asked for, but torch sees no CUDA device", file=sys.stderr)
+        return True
+    return False
+
+
 def _print_config(args: argparse.Namespace) -> int:
     import yaml
 
@@ -59,19 +79,11 @@ def _infer(args: argparse.Namespace) -> int:
     import time
 
     from attbev_warp.data import sample
-    from attbev_warp.models import build_model, load_bevfusion_checkpoint
     from attbev_warp.nn.head import CLASSES
 
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        print("attbev infer: --device cuda asked for, but torch sees no CUDA device", file=sys.stderr)
+    if _no_cuda(args, "infer"):
         return 2
-    torch.manual_seed(0)
-    model = build_model(_config(args)).eval().to(args.device)
-    if args.checkpoint:
-        report = load_bevfusion_checkpoint(model, args.checkpoint)
-        print(f"loaded {args.checkpoint}: {len(report.missing)} keys left fresh, {len(report.converted)} converted")
-    else:
-        print("no --checkpoint: the weights are random, so the boxes below are meaningless (they show the pipeline runs)")
+    model = _model(args, "the boxes below are meaningless (they show the pipeline runs)")
     batch = sample.sample_batch(model.cfg.image_size, args.device)
     t0 = time.perf_counter()
     (det,) = model.predict(batch)
@@ -100,14 +112,10 @@ def _eval(args: argparse.Namespace) -> int:
     from attbev_warp.data.infos import collate
     from attbev_warp.data.nuscenes import NuScenesDataset
     from attbev_warp.eval import evaluate, format_report, to_nuscenes_results
-    from attbev_warp.models import build_model, load_bevfusion_checkpoint
 
-    torch.manual_seed(0)
-    model = build_model(_config(args)).eval().to(args.device)
-    if args.checkpoint:
-        load_bevfusion_checkpoint(model, args.checkpoint)
-    else:
-        print("no --checkpoint: the weights are random, so the metrics only show that the pipeline runs")
+    if _no_cuda(args, "eval"):
+        return 2
+    model = _model(args, "the metrics only show that the pipeline runs")
     dataset = NuScenesDataset(args.dataroot, args.version, args.split, args.sweeps, model.cfg.image_size)
     detections, samples = [], []
     t0 = time.perf_counter()
@@ -177,10 +185,13 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("print-config", help="print a preset's (or a file's) config with overrides, as YAML")
     model_args(p)
     p.set_defaults(func=_print_config)
+    def run_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--checkpoint", help="mmdet3d BEVFusion weights (.pth); without it the weights are random")
+        p.add_argument("--device", default="cpu")
+
     p = sub.add_parser("infer", help="run a detector on the bundled real nuScenes frame")
     model_args(p)
-    p.add_argument("--checkpoint", help="mmdet3d BEVFusion weights (.pth); without it the weights are random")
-    p.add_argument("--device", default="cpu")
+    run_args(p)
     p.add_argument("--top", type=int, default=10, help="boxes to print")
     p.add_argument("--out", metavar="PATH", help="also write the detections as JSON")
     p.set_defaults(func=_infer)
@@ -189,8 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--version", default="v1.0-mini")
     p.add_argument("--split", default="mini_val")
     model_args(p)
-    p.add_argument("--checkpoint", help="mmdet3d BEVFusion weights (.pth); without it the weights are random")
-    p.add_argument("--device", default="cpu")
+    run_args(p)
     p.add_argument("--sweeps", type=int, default=9, help="earlier LiDAR sweeps added to each key frame")
     p.add_argument("--out", default="eval_out", help="folder for results and reports")
     p.set_defaults(func=_eval)

@@ -12,12 +12,14 @@ from attbev_warp.testing import real_frame_points, real_rig
 EXPECTED = Path(__file__).parent / "data" / "expected_keys.tsv"  # the public mmdet3d BEVFusion checkpoint's keys
 
 
-def expected(prefix: str) -> dict[str, tuple[int, ...]]:
+def expected(prefix: str = "") -> dict[str, tuple[int, ...]]:
+    """Keys and shapes of the public checkpoint under ``prefix`` (prefix stripped), or all of them."""
     keys = {}
     for line in EXPECTED.read_text().splitlines():
         name, shape = line.split("\t")
-        if name.startswith(prefix + "."):
-            keys[name[len(prefix) + 1:]] = tuple(int(s) for s in shape.strip("[]").split(",") if s.strip())
+        head = prefix + "." if prefix else ""
+        if name.startswith(head):
+            keys[name[len(head):]] = tuple(int(s) for s in shape.strip("[]").split(",") if s.strip())
     return keys
 
 

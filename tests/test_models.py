@@ -4,14 +4,11 @@ import torch
 from attbev_warp.data import sample
 from attbev_warp.models import BEVFusionConfig, build_model, load_bevfusion_checkpoint, preset_config
 
-from test_bev_modules import EXPECTED
+from test_bev_modules import expected
 
 
 def test_full_presets_have_the_public_checkpoint_keys():
-    want = {}
-    for line in EXPECTED.read_text().splitlines():
-        name, shape = line.split("\t")
-        want[name] = tuple(int(s) for s in shape.strip("[]").split(",") if s.strip())
+    want = expected()
     got = {k: tuple(v.shape) for k, v in build_model("bevfusion").state_dict().items()}
     assert got == want  # all 582 keys and shapes
     attbev = {k: tuple(v.shape) for k, v in build_model("attbev").state_dict().items()}

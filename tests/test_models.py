@@ -4,6 +4,7 @@ import torch
 from attbev_warp.data import sample
 from attbev_warp.models import BEVFusionConfig, build_model, load_bevfusion_checkpoint, preset_config
 
+from conftest import requires_cuda
 from test_bev_modules import expected
 
 
@@ -93,3 +94,30 @@ def test_mit_checkpoint_names_load():
     assert not report.missing and not report.unexpected
     for k, v in src.state_dict().items():
         assert torch.equal(dst.state_dict()[k], v), k
+
+
+@requires_cuda
+@pytest.mark.parametrize("preset", ["bevfusion-tiny", "attbev-tiny"])
+def test_cuda_forward_matches_cpu(preset):
+    """The whole detector (Warp ops on both devices) gives the same BEV features and dense heatmap on CUDA as
+    on CPU (the per-query outputs follow a top-k that float noise may reorder, so they are not compared)."""
+    torch.manual_seed(0)
+    model = build_model(preset).eval()
+    with torch.no_grad():
+        want = model.extract_feat(sample.sample_batch(model.cfg.image_size))
+        want_heat = model.bbox_head(want)["dense_heatmap"]
+        model.cuda()
+        got = model.extract_feat(sample.sample_batch(model.cfg.image_size, device="cuda"))
+        got_heat = model.bbox_head(got)["dense_heatmap"]
+    torch.testing.assert_close(got.cpu(), want, rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(got_heat.cpu(), want_heat, rtol=1e-3, atol=1e-3)
+
+
+@requires_cuda
+def test_full_attbev_predicts_on_cuda():
+    """The full-size AttBEV preset runs the bundled frame end to end on the GPU (random weights)."""
+    torch.manual_seed(0)
+    model = build_model("attbev").eval().cuda()
+    (det,) = model.predict(sample.sample_batch(model.cfg.image_size, device="cuda"))
+    assert det.boxes.is_cuda and det.boxes.shape[1] == 9 and 0 < det.boxes.shape[0] <= model.cfg.num_proposals
+    assert torch.isfinite(det.boxes).all() and ((det.scores >= 0) & (det.scores <= 1)).all()

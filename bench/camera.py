@@ -37,7 +37,18 @@ def cases(device: torch.device) -> list[Case]:
         return run
 
     size = "6x118x32x88, C=80, 360^2"
-    return [
+    feats_cl = feats.detach().permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+    # Points per thread: the default against other chunk sizes (1024 > the largest cell: no chunking).
+    plans = {chunk: camera.bev_pool_plan(geometry, chunk=chunk) for chunk in (8, 16, 64, 1024)}
+    sweep = [
+        Case(f"bev_pool fwd chunk={chunk} (vs {camera.DEFAULT_CHUNK})", size,
+             lambda p=p: camera.bev_pool(depth.detach(), feats.detach(), p),
+             lambda: camera.bev_pool(depth.detach(), feats.detach(), plan))
+        for chunk, p in plans.items()
+    ]
+    return sweep + [
+        Case("bev_pool fwd channels-last feats (vs v2-style)", size,
+             lambda: camera.bev_pool(depth.detach(), feats_cl, plan), lambda: _bev_pool_v2_style(depth.detach(), feats_cl, plan)),
         Case("frustum_geometry", "6 cams, 118x32x88", lambda: camera.frustum_geometry(*geom_args),
              lambda: camera.frustum_geometry_reference(*geom_args)),
         Case("bev_pool_plan", f"{geometry[..., 0].numel() // 1000}k frustum pts", lambda: camera.bev_pool_plan(geometry), None),

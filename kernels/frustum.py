@@ -165,6 +165,15 @@ def split_offset(index: int, inner: int, channels: int) -> int:
     return (index / inner) * channels * inner + index % inner
 
 
+@wp.func
+def store_chunk(acc: Any, dest: int, c: int, channels: int, inner: int, out: wp.array[Any], partial: wp.array2d[Any]):
+    """A chunk's sum goes to its run's item (dest >= 0) or, for a run of several chunks, to its slot -1 - dest."""
+    if dest >= 0:
+        out[split_offset(dest, inner, channels) + c * inner] = acc
+    else:
+        partial[-1 - dest, c] = acc
+
+
 @wp.kernel
 def bev_pool_forward(
     depth: wp.array[Any],
@@ -172,25 +181,47 @@ def bev_pool_forward(
     feat_inner: int,
     ranks_depth: wp.array[wp.int32],
     ranks_feat: wp.array[wp.int32],
-    interval_start: wp.array[wp.int32],
-    interval_length: wp.array[wp.int32],
-    interval_cell: wp.array[wp.int32],
+    chunk_start: wp.array[wp.int32],
+    chunk_length: wp.array[wp.int32],
+    chunk_dest: wp.array[wp.int32],
     channels: int,
     out_inner: int,
     # outputs
     out: wp.array[Any],
+    partial: wp.array2d[Any],
 ):
-    """out[cell, c] = sum over the cell's points of depth * feats[pixel, c], one thread per (interval, c).
+    """Sum of depth * feats[pixel, c] over one chunk of a cell's points, one thread per (chunk, c).
 
+    Chunks bound the serial work per thread (a cell near the ego car holds ~900 points).
     feats and out are flat [outer, channels, inner] buffers: inner = pixels of a camera
     (channels-first feats) or 1 (channels-last); inner = X * Y for the (B, Z*C, X, Y) BEV.
     """
-    i, c = wp.tid()
-    start = interval_start[i]
+    j, c = wp.tid()
+    start = chunk_start[j]
     acc = out.dtype(0.0)
-    for k in range(start, start + interval_length[i]):
+    for k in range(start, start + chunk_length[j]):
         acc += depth[ranks_depth[k]] * feats[split_offset(ranks_feat[k], feat_inner, channels) + c * feat_inner]
-    out[split_offset(interval_cell[i], out_inner, channels) + c * out_inner] = acc
+    store_chunk(acc, chunk_dest[j], c, channels, out_inner, out, partial)
+
+
+@wp.kernel
+def sum_chunk_partials(
+    partial: wp.array2d[Any],
+    run_slot: wp.array[wp.int32],
+    run_slots: wp.array[wp.int32],
+    run_dest: wp.array[wp.int32],
+    channels: int,
+    inner: int,
+    # outputs
+    out: wp.array[Any],
+):
+    """A run of several chunks: its slots summed in chunk order (a fixed order, so bit-identical results)."""
+    r, c = wp.tid()
+    first = run_slot[r]
+    acc = out.dtype(0.0)
+    for s in range(first, first + run_slots[r]):
+        acc += partial[s, c]
+    out[split_offset(run_dest[r], inner, channels) + c * inner] = acc
 
 
 @wp.kernel
@@ -220,30 +251,29 @@ def bev_pool_backward_depth(
 def bev_pool_backward_feats(
     grad_out: wp.array[Any],
     depth: wp.array[Any],
-    ranks_depth: wp.array[wp.int32],
-    ranks_bev: wp.array[wp.int32],
-    feat_order: wp.array[wp.int32],
-    feat_start: wp.array[wp.int32],
-    feat_length: wp.array[wp.int32],
-    feat_pixel: wp.array[wp.int32],
+    pixel_ranks_depth: wp.array[wp.int32],
+    pixel_ranks_bev: wp.array[wp.int32],
+    chunk_start: wp.array[wp.int32],
+    chunk_length: wp.array[wp.int32],
+    chunk_dest: wp.array[wp.int32],
     feat_inner: int,
     channels: int,
     out_inner: int,
     # outputs
     grad_feats: wp.array[Any],
+    partial: wp.array2d[Any],
 ):
-    """d feats[pixel, c] = sum over the pixel's kept points of grad_out[cell, c] * depth, one thread per (pixel run, c).
+    """d feats[pixel, c] = sum over the pixel's kept points of grad_out[cell, c] * depth, one thread per (chunk, c).
 
-    feat_order lists the kept points grouped by pixel (a stable sort by ranks_feat), so
-    the sum order is fixed: no atomics, bit-identical gradients run to run.
+    The pixel_* arrays list the kept points grouped by pixel (a stable sort of the plan by
+    pixel), so the sum order is fixed: no atomics, bit-identical gradients run to run.
     """
     j, c = wp.tid()
-    start = feat_start[j]
+    start = chunk_start[j]
     acc = grad_feats.dtype(0.0)
-    for t in range(start, start + feat_length[j]):
-        k = feat_order[t]
-        acc += grad_out[split_offset(ranks_bev[k], out_inner, channels) + c * out_inner] * depth[ranks_depth[k]]
-    grad_feats[split_offset(feat_pixel[j], feat_inner, channels) + c * feat_inner] = acc
+    for t in range(start, start + chunk_length[j]):
+        acc += grad_out[split_offset(pixel_ranks_bev[t], out_inner, channels) + c * out_inner] * depth[pixel_ranks_depth[t]]
+    store_chunk(acc, chunk_dest[j], c, channels, feat_inner, grad_feats, partial)
 
 
 @wp.kernel
@@ -293,8 +323,13 @@ def clear_empty_pixels(
 # Typed instances of the generic kernels, created before any launch (one module build).
 FLOAT_TYPES = (wp.float32, wp.float64)
 BEV_POOL_FORWARD = {
-    t: wp.overload(bev_pool_forward, {"depth": wp.array[t], "feats": wp.array[t], "out": wp.array[t]})
+    t: wp.overload(
+        bev_pool_forward, {"depth": wp.array[t], "feats": wp.array[t], "out": wp.array[t], "partial": wp.array2d[t]}
+    )
     for t in FLOAT_TYPES
+}
+SUM_CHUNK_PARTIALS = {
+    t: wp.overload(sum_chunk_partials, {"partial": wp.array2d[t], "out": wp.array[t]}) for t in FLOAT_TYPES
 }
 BEV_POOL_BACKWARD_DEPTH = {
     t: wp.overload(
@@ -304,7 +339,8 @@ BEV_POOL_BACKWARD_DEPTH = {
 }
 BEV_POOL_BACKWARD_FEATS = {
     t: wp.overload(
-        bev_pool_backward_feats, {"grad_out": wp.array[t], "depth": wp.array[t], "grad_feats": wp.array[t]}
+        bev_pool_backward_feats,
+        {"grad_out": wp.array[t], "depth": wp.array[t], "grad_feats": wp.array[t], "partial": wp.array2d[t]},
     )
     for t in FLOAT_TYPES
 }

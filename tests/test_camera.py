@@ -58,12 +58,28 @@ def test_frustum_values_are_bevfusions():
     assert us[0] == 0 and us[-1] == 703 and vs[-1] == 255 and abs(float(us[1]) - 703 / 87) < 1e-4
 
 
+def test_schedule_cuts_runs_into_chunks(device):
+    i32 = dict(dtype=torch.int32, device=device)
+    starts, lengths, dests = (torch.tensor(v, **i32) for v in ([0, 3, 4, 11], [3, 1, 7, 2], [5, 6, 7, 8]))
+    s = camera.schedule(starts, lengths, dests, chunk=3)
+    assert s.chunk_start.tolist() == [0, 3, 4, 7, 10, 11]
+    assert s.chunk_length.tolist() == [3, 1, 3, 3, 1, 2]
+    assert s.chunk_dest.tolist() == [5, 6, -1, -2, -3, 8]  # the 7-point run: slots 0, 1, 2
+    assert (s.run_slot.tolist(), s.run_slots.tolist(), s.run_dest.tolist(), s.slots) == ([0], [3], [7], 3)
+    empty = camera.schedule(starts[:0], lengths[:0], dests[:0], chunk=3)
+    assert empty.chunk_start.numel() == 0 and empty.slots == 0
+    with pytest.raises(ValueError, match="chunk must be >= 1"):
+        camera.schedule(starts, lengths, dests, chunk=0)
+
+
 @pytest.mark.parametrize("exact", [False, True])
-@pytest.mark.parametrize("b, n", [(1, 2), (2, 3)])
-def test_bev_pool_matches_lifted_reference(device, b, n, exact):
+@pytest.mark.parametrize("b, n, chunk", [(1, 2, 2), (2, 3, 2), (2, 3, camera.DEFAULT_CHUNK)])
+def test_bev_pool_matches_lifted_reference(device, b, n, chunk, exact):
     rig = random_rig(b, n)
     geometry = camera.frustum_geometry_reference(*rig, **SMALL).to(device)
-    plan = camera.bev_pool_plan(geometry, **BOUNDS, exact_bevfusion=exact)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS, exact_bevfusion=exact, chunk=chunk)
+    if chunk == 2:  # cells of several chunks (summed through slots) and of one
+        assert plan.pool.slots > 0 and (plan.pool.chunk_dest >= 0).any() and plan.unpool.slots > 0
     depth, feats = pool_inputs(geometry, device=device)
     got = camera.bev_pool(depth, feats, plan)
     want = camera.bev_pool_reference(depth, feats, geometry, **BOUNDS, exact_bevfusion=exact)
@@ -99,17 +115,19 @@ def test_bev_pool_gradcheck(device):
     rig = random_rig(2, 2, seed=3)
     geometry = camera.frustum_geometry_reference(*rig, image_size=(32, 64), feature_size=(3, 5), dbound=(1.0, 25.0, 4.0))
     bounds = dict(xbound=(-20.0, 20.0, 8.0), ybound=(-20.0, 20.0, 8.0), zbound=(-10.0, 10.0, 20.0))
-    plan = camera.bev_pool_plan(geometry.to(device), **bounds)
+    plan = camera.bev_pool_plan(geometry.to(device), **bounds, chunk=2)
+    assert plan.pool.slots > 0 and plan.unpool.slots > 0
     depth, feats = pool_inputs(geometry, c=3, device=device)
     depth.requires_grad_(True)
     feats.requires_grad_(True)
     assert torch.autograd.gradcheck(lambda d, f: camera.bev_pool(d, f, plan), (depth, feats))
 
 
-def test_bev_pool_backward_matches_reference_and_is_deterministic(device):
+@pytest.mark.parametrize("chunk", [3, camera.DEFAULT_CHUNK])
+def test_bev_pool_backward_matches_reference_and_is_deterministic(device, chunk):
     rig = random_rig(1, 3, seed=4)
     geometry = camera.frustum_geometry_reference(*rig, **SMALL).to(device)
-    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS, chunk=chunk)
     depth, feats = pool_inputs(geometry, c=6, dtype=torch.float32, device=device)
     depth.requires_grad_(True)
     feats.requires_grad_(True)
@@ -159,7 +177,9 @@ def test_plan_moves_between_devices(device):
     geometry = camera.frustum_geometry_reference(*random_rig(1, 1), **SMALL)
     plan = camera.bev_pool_plan(geometry, **BOUNDS)
     moved = plan.to(device)
-    assert moved.device.type == device.type and all(torch.equal(a.cpu(), b) for a, b in zip(moved[:10], plan[:10]))
+    tensors = lambda p: [*p[:8], *p.pool[:6], *p.unpool[:6]]  # noqa: E731
+    assert moved.device.type == device.type and all(torch.equal(a.cpu(), b) for a, b in zip(tensors(moved), tensors(plan)))
+    assert (moved.pool.slots, moved.unpool.slots) == (plan.pool.slots, plan.unpool.slots)
     assert moved.bev_shape == plan.bev_shape == (1, 1, 40, 40)
 
 
@@ -240,18 +260,20 @@ def test_opcheck(device):
     geometry = camera.frustum_geometry(*rig, **SMALL)
     lo, size, counts = camera._bev_grid(BOUNDS["xbound"], BOUNDS["ybound"], BOUNDS["zbound"])
     torch.library.opcheck(torch.ops.attbev.bev_pool_plan, (geometry, lo, size, counts, False))
-    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS, chunk=2)
     depth, feats = pool_inputs(geometry, dtype=torch.float32, device=device)
     depth.requires_grad_(True)
     feats.requires_grad_(True)
+    unpool = (*plan[6:8], list(plan.unpool[:6]), plan.unpool.slots)
     torch.library.opcheck(
         torch.ops.attbev.bev_pool,
-        (depth, feats, 8 * 22, *plan[:10], list(plan.bev_shape), 40 * 40),
+        (depth, feats, 8 * 22, *plan[:2], list(plan.pool[:6]), plan.pool.slots, plan.ranks_bev, *unpool,
+         list(plan.bev_shape), 40 * 40),
     )
     out = camera.bev_pool(depth, feats, plan)
     torch.library.opcheck(
         torch.ops.attbev.bev_pool_backward,
-        (torch.randn_like(out), depth.detach(), feats.detach(), 8 * 22, *plan[:3], *plan[6:10], 40 * 40),
+        (torch.randn_like(out), depth.detach(), feats.detach(), 8 * 22, *plan[:3], *unpool, 40 * 40),
     )
     xyz = torch.randn(200, 3, device=device) * 10
     sample = torch.zeros(200, dtype=torch.int32, device=device)

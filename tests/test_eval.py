@@ -1,12 +1,13 @@
 import numpy as np
 import pytest
-from pyquaternion import Quaternion
 
-from attbev_warp.data.synthetic import build_synthetic_nuscenes, lidar_poses
-from attbev_warp.eval import evaluate, to_nuscenes_results
-from attbev_warp.eval.nuscenes import CLASSES
+nuscenes = pytest.importorskip("nuscenes")  # the test extra installs nuscenes-devkit (and pyquaternion)
 
-nuscenes = pytest.importorskip("nuscenes")
+from pyquaternion import Quaternion  # noqa: E402
+
+from attbev_warp.data.synthetic import build_synthetic_nuscenes, lidar_poses  # noqa: E402
+from attbev_warp.eval import evaluate, to_nuscenes_results  # noqa: E402
+from attbev_warp.eval.nuscenes import CLASSES  # noqa: E402
 NAMES = {"vehicle.car": "car", "vehicle.truck": "truck", "vehicle.construction": "construction_vehicle",
          "vehicle.bus.rigid": "bus", "vehicle.trailer": "trailer", "movable_object.barrier": "barrier",
          "vehicle.motorcycle": "motorcycle", "vehicle.bicycle": "bicycle", "human.pedestrian.adult": "pedestrian",

@@ -45,14 +45,9 @@ def bev_pool_v2(
     i32 = lambda t: t.to(torch.int32).contiguous()  # noqa: E731
     ranks_depth, ranks_feat, ranks_bev = i32(ranks_depth), i32(ranks_feat), i32(ranks_bev)
     interval_starts, interval_lengths = i32(interval_starts), i32(interval_lengths)
-    # The feature gradient walks the points grouped by pixel: a stable sort by ranks_feat.
-    feat_keys, feat_order = torch.sort(ranks_feat, stable=True)
-    feat_pixels, feat_lengths = torch.unique_consecutive(feat_keys, return_counts=True)
-    feat_starts = torch.cumsum(feat_lengths, 0) - feat_lengths
-    compute = depth.dtype if depth.dtype in (torch.float32, torch.float64) else torch.float32
-    out = torch.ops.attbev.bev_pool(
-        depth.to(compute).contiguous(), feat.to(compute).contiguous().permute(0, 1, 4, 2, 3), 1, ranks_depth,
-        ranks_feat, ranks_bev, interval_starts, interval_lengths, ranks_bev[interval_starts.long()],
-        i32(feat_order), i32(feat_starts), i32(feat_lengths), i32(feat_pixels), [b, z, y, x], 1,
-    )
+    pool = camera.schedule(interval_starts, interval_lengths, ranks_bev[interval_starts.long()], camera.DEFAULT_CHUNK)
+    pixels = depth.shape[0] * depth.shape[1] * depth.shape[3] * depth.shape[4]
+    unpool = camera._group_by_pixel(ranks_depth, ranks_feat, ranks_bev, pixels, camera.DEFAULT_CHUNK)
+    out = camera._pool(depth, feat.permute(0, 1, 4, 2, 3), ranks_depth, ranks_feat, pool, ranks_bev, *unpool,
+                       [b, z, y, x], 1)
     return out.view(b, z, y, x, c).permute(0, 4, 1, 2, 3).contiguous().to(depth.dtype)

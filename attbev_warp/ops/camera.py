@@ -161,6 +161,65 @@ def frustum_geometry_reference(
 # --- bev_pool plan ------------------------------------------------------------------------
 
 
+class Schedule(NamedTuple):
+    """Runs of items (a BEV cell's points, a pixel's points) cut into chunks of at most ``chunk`` items.
+
+    One thread sums one chunk per channel, so no thread walks a long run alone (the cell
+    under the ego car holds ~900 frustum points; the median cell 12). A run of one chunk
+    writes its result; the chunks of a longer run write slots that a second pass sums in
+    chunk order (fixed order: deterministic).
+
+    * chunk_start / chunk_length int32 [J]: the chunk's items ``[start, start + length)``.
+    * chunk_dest int32 [J]: the run's destination (>= 0) or ``-1 - slot`` for a chunk of a longer run.
+    * run_slot / run_slots / run_dest int32 [R]: per run of several chunks, its first slot,
+      its number of slots and its destination.
+    * slots: the number of slots (int, known without a sync).
+    """
+
+    chunk_start: Tensor
+    chunk_length: Tensor
+    chunk_dest: Tensor
+    run_slot: Tensor
+    run_slots: Tensor
+    run_dest: Tensor
+    slots: int
+
+    def to(self, device) -> "Schedule":
+        return Schedule(*(t.to(device) for t in self[:6]), self.slots)
+
+
+def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int) -> Schedule:
+    """The :class:`Schedule` of runs ``[starts, starts + lengths)`` with destinations ``dests`` (int [R] each).
+
+    Torch ops on the runs' device; its host syncs read the numbers of chunks and of slots.
+    """
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    dev = starts.device
+    i32 = dict(dtype=torch.int32, device=dev)
+    starts, lengths, dests = (t.to(torch.int32) for t in (starts, lengths, dests))
+    n = (lengths + (chunk - 1)) // chunk
+    first = torch.cumsum(n, 0, dtype=torch.int32) - n
+    total = int(n.sum()) if n.numel() else 0  # host sync: the number of chunks
+    run = torch.repeat_interleave(torch.arange(n.numel(), device=dev), n.long(), output_size=total)
+    offset = (torch.arange(total, **i32) - first[run]) * chunk
+    long_run = n[run] > 1
+    slot = torch.cumsum(long_run, 0, dtype=torch.int32) - 1
+    multi = torch.nonzero(n > 1).squeeze(1)
+    return Schedule(
+        (starts[run] + offset).contiguous(),
+        torch.clamp(lengths[run] - offset, max=chunk).contiguous(),
+        torch.where(long_run, -1 - slot, dests[run]).contiguous(),
+        slot[first[multi].long()].contiguous(),
+        n[multi].contiguous(),
+        dests[multi].contiguous(),
+        int(long_run.sum()),  # host sync: the number of slots
+    )
+
+
+DEFAULT_CHUNK = 32  # points per thread; see bench/RESULTS.md for the sweep that chose it
+
+
 class BEVPoolPlan(NamedTuple):
     """Which frustum points reach which BEV cell, for a fixed calibration (tensors only; see :func:`bev_pool_plan`).
 
@@ -170,8 +229,10 @@ class BEVPoolPlan(NamedTuple):
     * ranks_feat int32 [K]: flat pixel index ``(b * N + n) * fH * fW + h * fW + w``.
     * ranks_bev int32 [K]: flat cell ``((b * Z + z) * X + x) * Y + y``.
     * interval_starts / interval_lengths / interval_cells int32 [I]: one run per non-empty cell.
-    * feat_order int32 [K]: the kept points grouped by pixel (stable), for the feature gradient;
-      feat_starts / feat_lengths / feat_pixels int32 [P]: one run per pixel that reaches the grid.
+    * pixel_ranks_depth / pixel_ranks_bev int32 [K]: the same points grouped by pixel (stable:
+      cell order within a pixel), for the feature gradient.
+    * pool: :class:`Schedule` of the cell intervals (forward); unpool: of the pixel runs
+      (feature gradient, destinations = pixels).
     * depth_shape (B, N, D, fH, fW) and bev_shape (B, Z, X, Y): plain int tuples (known without a sync).
     """
 
@@ -181,10 +242,10 @@ class BEVPoolPlan(NamedTuple):
     interval_starts: Tensor
     interval_lengths: Tensor
     interval_cells: Tensor
-    feat_order: Tensor
-    feat_starts: Tensor
-    feat_lengths: Tensor
-    feat_pixels: Tensor
+    pixel_ranks_depth: Tensor
+    pixel_ranks_bev: Tensor
+    pool: Schedule
+    unpool: Schedule
     depth_shape: tuple[int, int, int, int, int]
     bev_shape: tuple[int, int, int, int]
 
@@ -203,6 +264,7 @@ def bev_pool_plan(
     zbound: Sequence[float] = (-10.0, 10.0, 20.0),
     *,
     exact_bevfusion: bool = False,
+    chunk: int = DEFAULT_CHUNK,
 ) -> BEVPoolPlan:
     """Plan the pooling of frustum points into BEV cells (build once per calibration, reuse per frame).
 
@@ -212,6 +274,7 @@ def bev_pool_plan(
         xbound, ybound, zbound: (lo, hi, size) per axis; count = round((hi - lo) / size).
         exact_bevfusion: truncate toward zero like BEVFusion's ``.long()`` (see module doc)
             instead of flooring.
+        chunk: at most this many points are summed by one thread (see :class:`Schedule`).
 
     Returns:
         :class:`BEVPoolPlan` on geometry's device. Built with Warp scans and radix sorts; its
@@ -221,9 +284,15 @@ def bev_pool_plan(
     if geometry.shape[-1] != 3:
         raise ValueError(f"geometry must be [B, N, D, fH, fW, 3], got {tuple(geometry.shape)}")
     lo, size, counts = _bev_grid(xbound, ybound, zbound)
-    tensors = torch.ops.attbev.bev_pool_plan(geometry.float().contiguous(), lo, size, counts, exact_bevfusion)
-    b = geometry.shape[0]
-    return BEVPoolPlan(*tensors, tuple(geometry.shape[:5]), (b, counts[2], counts[0], counts[1]))
+    ranks_depth, ranks_feat, ranks_bev, starts, lengths, cells = torch.ops.attbev.bev_pool_plan(
+        geometry.float().contiguous(), lo, size, counts, exact_bevfusion
+    )
+    b, n, _, fh, fw = geometry.shape[:5]
+    pixel_ranks_depth, pixel_ranks_bev, unpool = _group_by_pixel(ranks_depth, ranks_feat, ranks_bev, b * n * fh * fw, chunk)
+    return BEVPoolPlan(
+        ranks_depth, ranks_feat, ranks_bev, starts, lengths, cells, pixel_ranks_depth, pixel_ranks_bev,
+        schedule(starts, lengths, cells, chunk), unpool, tuple(geometry.shape[:5]), (b, counts[2], counts[0], counts[1]),
+    )
 
 
 def _bev_grid(xbound, ybound, zbound) -> tuple[List[float], List[float], List[int]]:
@@ -252,10 +321,35 @@ def _runs(sorted_keys: Tensor, count: int, like: Tensor) -> tuple[Tensor, Tensor
     return starts, ends - starts, sorted_keys[:count][starts.long()]
 
 
+def _sorted_by(keys: Tensor, end_bit: int) -> tuple[Tensor, Tensor]:
+    """(sorted keys [2K] with scratch, order int32 [K]): a stable Warp radix sort of int32 keys [K]."""
+    k = keys.shape[0]
+    sort_keys = torch.empty(2 * k, dtype=torch.int32, device=keys.device)
+    order = torch.empty(2 * k, dtype=torch.int32, device=keys.device)
+    sort_keys[:k] = keys
+    order[:k] = torch.arange(k, dtype=torch.int32, device=keys.device)
+    with _warp.stream_scope(keys):
+        _warp.radix_sort_pairs(sort_keys, order, k, max(end_bit, 1))
+    return sort_keys, order[:k]
+
+
+def _group_by_pixel(
+    ranks_depth: Tensor, ranks_feat: Tensor, ranks_bev: Tensor, pixels: int, chunk: int
+) -> tuple[Tensor, Tensor, Schedule]:
+    """The points regrouped by pixel (stable) for the feature gradient: (ranks_depth, ranks_bev, schedule)."""
+    k = ranks_feat.shape[0]
+    keys, order = _sorted_by(ranks_feat, (pixels - 1).bit_length())
+    with _warp.stream_scope(ranks_feat):
+        starts, lengths, pixel = _runs(keys, k, ranks_feat)
+    idx = order.long()
+    return ranks_depth[idx].contiguous(), ranks_bev[idx].contiguous(), schedule(starts, lengths, pixel, chunk)
+
+
 @torch.library.custom_op("attbev::bev_pool_plan", mutates_args=())
 def _bev_pool_plan_op(
     geometry: Tensor, lo: List[float], size: List[float], counts: List[int], exact_bevfusion: bool
-) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """(ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, interval_cells)."""
     b, n, d, fh, fw, _ = geometry.shape
     dev, total, pixels = geometry.device, geometry[..., 0].numel(), fh * fw
     gx, gy, gz = counts
@@ -273,35 +367,25 @@ def _bev_pool_plan_op(
         )
         _warp.scan(kept, kept_rank, inclusive=True)
         k = int(kept_rank[total - 1]) if total else 0  # host sync: the number of kept points
-        cells = torch.empty(2 * k, **i32)  # 2k: the radix sort's scratch half
-        order = torch.empty(2 * k, **i32)
+        cells = torch.empty(k, **i32)
         depth_idx = torch.empty(k, **i32)
         feat_idx = torch.empty(k, **i32)
         _warp.launch(K.compact_frustum_points, total, [cell, kept, kept_rank, d, pixels], [cells, depth_idx, feat_idx], geometry)
-        order[:k] = torch.arange(k, **i32)
-        _warp.radix_sort_pairs(cells, order, k, (b * gz * gx * gy - 1).bit_length())
+        sorted_cells, order = _sorted_by(cells, (b * gz * gx * gy - 1).bit_length())
         ranks_depth = torch.empty(k, **i32)
-        ranks_feat = torch.empty(2 * k, **i32)
+        ranks_feat = torch.empty(k, **i32)
         _warp.launch(K.gather_by_order, k, [order, depth_idx], [ranks_depth], geometry)
         _warp.launch(K.gather_by_order, k, [order, feat_idx], [ranks_feat], geometry)
-        ranks_bev = cells[:k].clone()
-        interval_starts, interval_lengths, interval_cells = _runs(cells, k, geometry)
-        # Group the points by pixel for the feature gradient (stable: by cell order within a pixel).
-        feat_order = torch.empty(2 * k, **i32)
-        feat_order[:k] = torch.arange(k, **i32)
-        feat_keys = ranks_feat.clone()
-        _warp.radix_sort_pairs(feat_keys, feat_order, k, (b * n * pixels - 1).bit_length())
-        feat_starts, feat_lengths, feat_pixels = _runs(feat_keys, k, geometry)
-    return (ranks_depth, ranks_feat[:k].clone(), ranks_bev, interval_starts, interval_lengths, interval_cells,
-            feat_order[:k].clone(), feat_starts, feat_lengths, feat_pixels)
+        interval_starts, interval_lengths, interval_cells = _runs(sorted_cells, k, geometry)
+    return ranks_depth, ranks_feat, sorted_cells[:k].clone(), interval_starts, interval_lengths, interval_cells
 
 
 @_bev_pool_plan_op.register_fake
 def _(geometry, lo, size, counts, exact_bevfusion):
     ctx = torch.library.get_ctx()
-    k, i, p = ctx.new_dynamic_size(), ctx.new_dynamic_size(), ctx.new_dynamic_size()
+    k, i = ctx.new_dynamic_size(), ctx.new_dynamic_size()
     e = lambda m: geometry.new_empty((m,), dtype=torch.int32)  # noqa: E731
-    return e(k), e(k), e(k), e(i), e(i), e(i), e(k), e(p), e(p), e(p)
+    return e(k), e(k), e(k), e(i), e(i), e(i)
 
 
 # --- bev_pool -----------------------------------------------------------------------------
@@ -343,13 +427,20 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
     if feats.shape[:2] != depth.shape[:2] or feats.shape[3:] != depth.shape[3:]:
         raise ValueError(f"feats must be [B, N, C, fH, fW] = {[b, n, 'C', fh, fw]}, got {list(feats.shape)}")
     _, gz, gx, gy = plan.bev_shape
+    return _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.ranks_bev, plan.pixel_ranks_depth,
+                 plan.pixel_ranks_bev, plan.unpool, list(plan.bev_shape), gx * gy)
+
+
+def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: Schedule, ranks_bev: Tensor,
+          pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, unpool: Schedule, bev_shape: List[int],
+          out_inner: int) -> Tensor:
+    """The bev_pool op in depth/feats' promoted dtype (half types pooled in float32); checks done by the callers."""
     dtype = torch.promote_types(depth.dtype, feats.dtype)
     compute = dtype if dtype in _NATIVE else torch.float32
     x, inner = _feat_layout(feats.to(compute))
     out = torch.ops.attbev.bev_pool(
-        depth.to(compute).contiguous(), x, inner, plan.ranks_depth, plan.ranks_feat, plan.ranks_bev,
-        plan.interval_starts, plan.interval_lengths, plan.interval_cells, plan.feat_order, plan.feat_starts,
-        plan.feat_lengths, plan.feat_pixels, list(plan.bev_shape), gx * gy,
+        depth.to(compute).contiguous(), x, inner, ranks_depth, ranks_feat, list(pool[:6]), pool.slots, ranks_bev,
+        pixel_ranks_depth, pixel_ranks_bev, list(unpool[:6]), unpool.slots, bev_shape, out_inner,
     )
     return out.to(dtype)
 
@@ -359,23 +450,35 @@ def _bev_out_shape(feats: Tensor, bev_shape: List[int]) -> tuple[int, int, int, 
     return b, gz * feats.shape[2], gx, gy
 
 
+def _run_schedule(kernel, finish, dims_inputs, sched: List[Tensor], slots: int, channels: int, inner: int,
+                  out: Tensor, like: Tensor) -> None:
+    """Launch a chunk kernel (its inputs, then the schedule's chunks) and sum the slots of the longer runs into out."""
+    chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest = sched
+    partial = out.new_empty((slots, channels))
+    inputs, scalars = dims_inputs
+    _warp.launch(kernel, (chunk_start.shape[0], channels), [*inputs, chunk_start, chunk_length, chunk_dest, *scalars],
+                 [_flat(out), partial], like)
+    _warp.launch(finish, (run_slot.shape[0], channels), [partial, run_slot, run_slots, run_dest, channels, inner],
+                 [_flat(out)], like)
+
+
 @torch.library.custom_op("attbev::bev_pool", mutates_args=())
 def _bev_pool_op(
-    depth: Tensor, feats: Tensor, feat_inner: int, ranks_depth: Tensor, ranks_feat: Tensor, ranks_bev: Tensor,
-    interval_starts: Tensor, interval_lengths: Tensor, interval_cells: Tensor, feat_order: Tensor,
-    feat_starts: Tensor, feat_lengths: Tensor, feat_pixels: Tensor, bev_shape: List[int], out_inner: int,
+    depth: Tensor, feats: Tensor, feat_inner: int, ranks_depth: Tensor, ranks_feat: Tensor, pool: List[Tensor],
+    pool_slots: int, ranks_bev: Tensor, pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, unpool: List[Tensor],
+    unpool_slots: int, bev_shape: List[int], out_inner: int,
 ) -> Tensor:
-    """out: [B, Z*C, X, Y] buffer; out_inner = X*Y writes that layout, 1 writes [B, Z, X, Y, C] into it."""
+    """out: [B, Z*C, X, Y] buffer; out_inner = X*Y writes that layout, 1 writes [B, Z, X, Y, C] into it.
+
+    ranks_bev, pixel_* and unpool are the backward's (inputs here so autograd saves them)."""
     c = feats.shape[2]
     out = depth.new_zeros(_bev_out_shape(feats, bev_shape))  # cells no point reaches stay 0
+    wt = _warp.wp_dtype(depth.dtype)
     with _warp.stream_scope(depth):
-        _warp.launch(
-            K.BEV_POOL_FORWARD[_warp.wp_dtype(depth.dtype)],
-            (interval_starts.shape[0], c),
-            [_flat(depth), _flat(feats), feat_inner, ranks_depth, ranks_feat, interval_starts, interval_lengths,
-             interval_cells, c, out_inner],
-            [out.view(-1)],
-            depth,
+        _run_schedule(
+            K.BEV_POOL_FORWARD[wt], K.SUM_CHUNK_PARTIALS[wt],
+            ([_flat(depth), _flat(feats), feat_inner, ranks_depth, ranks_feat], [c, out_inner]),
+            pool, pool_slots, c, out_inner, out, depth,
         )
     return out
 
@@ -386,15 +489,15 @@ def _flat(t: Tensor) -> Tensor:
 
 
 @_bev_pool_op.register_fake
-def _(depth, feats, feat_inner, ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths,
-      interval_cells, feat_order, feat_starts, feat_lengths, feat_pixels, bev_shape, out_inner):
+def _(depth, feats, feat_inner, ranks_depth, ranks_feat, pool, pool_slots, ranks_bev, pixel_ranks_depth,
+      pixel_ranks_bev, unpool, unpool_slots, bev_shape, out_inner):
     return depth.new_empty(_bev_out_shape(feats, bev_shape))
 
 
 @torch.library.custom_op("attbev::bev_pool_backward", mutates_args=())
 def _bev_pool_backward_op(
     grad_out: Tensor, depth: Tensor, feats: Tensor, feat_inner: int, ranks_depth: Tensor, ranks_feat: Tensor,
-    ranks_bev: Tensor, feat_order: Tensor, feat_starts: Tensor, feat_lengths: Tensor, feat_pixels: Tensor,
+    ranks_bev: Tensor, pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, unpool: List[Tensor], unpool_slots: int,
     out_inner: int,
 ) -> Tuple[Tensor, Tensor]:
     c = feats.shape[2]
@@ -410,40 +513,35 @@ def _bev_pool_backward_op(
             [_flat(grad_depth)],
             depth,
         )
-        _warp.launch(
-            K.BEV_POOL_BACKWARD_FEATS[wt],
-            (feat_starts.shape[0], c),
-            [_flat(grad_out), _flat(depth), ranks_depth, ranks_bev, feat_order, feat_starts, feat_lengths,
-             feat_pixels, feat_inner, c, out_inner],
-            [_flat(grad_feats)],
-            depth,
+        _run_schedule(
+            K.BEV_POOL_BACKWARD_FEATS[wt], K.SUM_CHUNK_PARTIALS[wt],
+            ([_flat(grad_out), _flat(depth), pixel_ranks_depth, pixel_ranks_bev], [feat_inner, c, out_inner]),
+            unpool, unpool_slots, c, feat_inner, grad_feats, depth,
         )
     return grad_depth, grad_feats
 
 
 @_bev_pool_backward_op.register_fake
-def _(grad_out, depth, feats, feat_inner, ranks_depth, ranks_feat, ranks_bev, feat_order, feat_starts,
-      feat_lengths, feat_pixels, out_inner):
+def _(grad_out, depth, feats, feat_inner, ranks_depth, ranks_feat, ranks_bev, pixel_ranks_depth, pixel_ranks_bev,
+      unpool, unpool_slots, out_inner):
     return torch.empty_like(depth), torch.empty_like(feats)
 
 
 def _bev_pool_setup(ctx, inputs, output):
-    depth, feats, feat_inner, ranks_depth, ranks_feat, ranks_bev, *_rest = inputs
-    feat_order, feat_starts, feat_lengths, feat_pixels = inputs[9:13]
-    ctx.save_for_backward(depth, feats, ranks_depth, ranks_feat, ranks_bev, feat_order, feat_starts, feat_lengths,
-                          feat_pixels)
-    ctx.feat_inner, ctx.out_inner = feat_inner, inputs[14]
+    (depth, feats, feat_inner, ranks_depth, ranks_feat, _pool, _pool_slots, ranks_bev, pixel_ranks_depth,
+     pixel_ranks_bev, unpool, unpool_slots, _bev_shape, out_inner) = inputs
+    ctx.save_for_backward(depth, feats, ranks_depth, ranks_feat, ranks_bev, pixel_ranks_depth, pixel_ranks_bev, *unpool)
+    ctx.feat_inner, ctx.out_inner, ctx.unpool_slots = feat_inner, out_inner, unpool_slots
 
 
 def _bev_pool_backward(ctx, grad_out):
-    depth, feats, ranks_depth, ranks_feat, ranks_bev, feat_order, feat_starts, feat_lengths, feat_pixels = (
-        ctx.saved_tensors
-    )
+    depth, feats, ranks_depth, ranks_feat, ranks_bev, pixel_ranks_depth, pixel_ranks_bev, *unpool = ctx.saved_tensors
     grad_depth, grad_feats = torch.ops.attbev.bev_pool_backward(
-        grad_out, depth, feats, ctx.feat_inner, ranks_depth, ranks_feat, ranks_bev, feat_order, feat_starts,
-        feat_lengths, feat_pixels, ctx.out_inner,
+        grad_out, depth, feats, ctx.feat_inner, ranks_depth, ranks_feat, ranks_bev, pixel_ranks_depth,
+        pixel_ranks_bev, unpool, ctx.unpool_slots, ctx.out_inner,
     )
-    return (grad_depth, grad_feats) + (None,) * 13
+    none6 = [None] * 6  # the schedules are lists of tensors: their gradients are lists too
+    return grad_depth, grad_feats, None, None, None, none6, None, None, None, None, none6, None, None, None
 
 
 _bev_pool_op.register_autograd(_bev_pool_backward, setup_context=_bev_pool_setup)

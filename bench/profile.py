@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 
 import torch
 from torch.profiler import ProfilerActivity, profile
@@ -17,7 +18,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--family", default="voxel", choices=sorted(FAMILIES))
-    parser.add_argument("--case", default="", help="only cases whose op name contains this")
+    parser.add_argument("--case", default="", help="only cases whose op name matches this regular expression")
     parser.add_argument("--iters", type=int, default=20)
     parser.add_argument("--rows", type=int, default=15)
     args = parser.parse_args(argv)
@@ -25,7 +26,7 @@ def main(argv: list[str] | None = None) -> None:
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
     sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
     for case in FAMILIES[args.family](device):
-        if args.case not in case.op:
+        if not re.search(args.case, case.op):
             continue
         for _ in range(3):
             case.ours()

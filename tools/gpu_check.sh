@@ -3,7 +3,8 @@
 # parts under .devwheels/ (made by ../shared/tools/warp-wheel-parts.sh and copied to /tmp/wparts by the
 # earlier runs) and this project's wheel from .whl/ (pip wheel --no-deps --no-build-isolation . -w .whl),
 # then run the CUDA tests and the GPU benchmarks, writing logs and JSON under $OUT.
-#   usage: bash tools/gpu_check.sh [bench families...]      (default: all families)
+#   usage: bash tools/gpu_check.sh [bench families...]      (default: all families; "none": no bench)
+#   env: TESTS=0 skips the tests; PROFILE="family:case family:case" adds torch.profiler tables.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 repo=$(pwd)
@@ -19,8 +20,13 @@ pip install -q --no-index --no-deps --upgrade --target /tmp/site .whl/*.whl || e
 export PYTHONPATH=/tmp/site
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$out/gpu.txt"
 rm -rf /tmp/t && cp -r tests /tmp/t
-(cd /tmp/t && timeout "${TEST_TIMEOUT:-240}" python -m pytest -q -p no:cacheprovider -k "cuda or current_stream or contention" \
+[ "${TESTS:-1}" = 0 ] || (cd /tmp/t && timeout "${TEST_TIMEOUT:-240}" python -m pytest -q -p no:cacheprovider -k "cuda or current_stream or contention" \
   > "$out/tests.log" 2>&1; tail -3 "$out/tests.log")
+for spec in ${PROFILE:-}; do
+  (cd /tmp && timeout 200 python -m attbev_warp.bench.profile --device cuda --family "${spec%%:*}" --case "${spec#*:}" \
+    --iters 10 --rows 14 2>&1 | grep -v -i warn | tee -a "$out/profile.txt")
+done
+[ "${1:-}" = none ] && exit 0
 families=()
 for f in "${@:-voxel camera cbam sparse model}"; do for g in $f; do families+=(--family "$g"); done; done
 (cd /tmp && timeout "${BENCH_TIMEOUT:-300}" python -m attbev_warp.cli bench ops --device cuda --iters "${ITERS:-50}" \

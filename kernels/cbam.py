@@ -3,12 +3,19 @@
 # BEV attention pools (CBAM)
 #
 # Warp kernels of the CBAM ops (torch ops in attbev_warp.ops.cbam) over a
-# [B, C, H*W] map:
-#   * channel pool: mean and max over H*W per (b, c), in two passes over
-#     fixed lanes (no atomics, fixed order: deterministic),
-#   * spatial pool: mean and max over C of x * channel_scale per (b, pixel),
+# [B, C, H*W] map x of dtype T (float16, bfloat16, float32, float64), with
+# accumulators and scales of dtype A (float32 for the half types, else T):
+#   * channel pool: sum, max and arg-max over H*W per row (b, c): lanes of a
+#     row, then lanes combined twice (every pass has enough threads),
+#   * spatial pool: sum, max and arg-max over C of x * channel_scale per
+#     (b, pixel): channel groups, then the groups combined,
 #   * cbam_apply: x * channel_scale * spatial_scale,
-# and their backward kernels (max gradients go to the saved arg-max).
+# and their backward kernels (a max's gradient goes to the saved arg-max).
+# Every reduction has a fixed order and no atomics: bit-identical results.
+#
+# The hot loops load UNROLL elements before using any: a GPU thread stalls at
+# the first use of a load, so one load per iteration leaves the memory system
+# idle (measured on the H100: 0.5 us per iteration, latency-bound).
 ###########################################################################
 
 from typing import Any
@@ -18,11 +25,54 @@ import warp as wp
 # Backward kernels are written out; Warp's adjoint would misplace a max's gradient.
 wp.set_module_options({"enable_backward": False})
 
+UNROLL = wp.constant(4)
+
 
 @wp.func
 def takes_max(x: Any, best: Any) -> bool:
     """x replaces the running max: larger, or the first NaN (NaN propagates, as torch.amax)."""
     return x > best or (x != x and best == best)
+
+
+@wp.func
+def pool_step(v: Any, i: int, acc: Any, best: Any, arg: int):
+    """Element v at index i into a running (sum, max, arg-max); a tie keeps the earlier index."""
+    if arg < 0 or takes_max(v, best):
+        return acc + v, v, i
+    return acc + v, best, arg
+
+
+@wp.func
+def merge_max(v: Any, a: int, best: Any, best_arg: int):
+    """Two partial maxima (arg < 0: empty); a tie goes to the lower index, whatever the merge order."""
+    if a >= 0 and (best_arg < 0 or takes_max(v, best) or (v == best and a < best_arg)):
+        return v, a
+    return best, best_arg
+
+
+@wp.func
+def combine_lanes(part_sum: wp.array2d[Any], part_max: wp.array2d[Any], part_arg: wp.array2d[wp.int32], r: int, lane: int, step: int):
+    """Sum, max and arg-max of the partials part_*[r, lane], [r, lane + step], ... in lane order."""
+    n = part_sum.shape[1]
+    acc = part_sum.dtype(0.0)
+    best = part_max.dtype(-wp.inf)
+    best_arg = int(-1)
+    i = lane
+    while i + 3 * step < n:
+        s0, s1, s2, s3 = part_sum[r, i], part_sum[r, i + step], part_sum[r, i + 2 * step], part_sum[r, i + 3 * step]
+        m0, m1, m2, m3 = part_max[r, i], part_max[r, i + step], part_max[r, i + 2 * step], part_max[r, i + 3 * step]
+        a0, a1, a2, a3 = part_arg[r, i], part_arg[r, i + step], part_arg[r, i + 2 * step], part_arg[r, i + 3 * step]
+        acc = acc + s0 + s1 + s2 + s3
+        best, best_arg = merge_max(m0, a0, best, best_arg)
+        best, best_arg = merge_max(m1, a1, best, best_arg)
+        best, best_arg = merge_max(m2, a2, best, best_arg)
+        best, best_arg = merge_max(m3, a3, best, best_arg)
+        i += UNROLL * step
+    while i < n:
+        acc += part_sum[r, i]
+        best, best_arg = merge_max(part_max[r, i], part_arg[r, i], best, best_arg)
+        i += step
+    return acc, best, best_arg
 
 
 @wp.kernel
@@ -40,15 +90,41 @@ def channel_pool_partials(
     acc = part_sum.dtype(0.0)
     best = part_max.dtype(-wp.inf)
     arg = int(-1)
-    for i in range(lane, n, lanes):
-        v = x[r, i]
-        acc += v
-        if arg < 0 or takes_max(v, best):
-            best = v
-            arg = i
+    i = lane
+    while i + 3 * lanes < n:
+        v0 = part_sum.dtype(x[r, i])
+        v1 = part_sum.dtype(x[r, i + lanes])
+        v2 = part_sum.dtype(x[r, i + 2 * lanes])
+        v3 = part_sum.dtype(x[r, i + 3 * lanes])
+        acc, best, arg = pool_step(v0, i, acc, best, arg)
+        acc, best, arg = pool_step(v1, i + lanes, acc, best, arg)
+        acc, best, arg = pool_step(v2, i + 2 * lanes, acc, best, arg)
+        acc, best, arg = pool_step(v3, i + 3 * lanes, acc, best, arg)
+        i += UNROLL * lanes
+    while i < n:
+        acc, best, arg = pool_step(part_sum.dtype(x[r, i]), i, acc, best, arg)
+        i += lanes
     part_sum[r, lane] = acc
     part_max[r, lane] = best
     part_arg[r, lane] = arg
+
+
+@wp.kernel
+def channel_pool_combine(
+    part_sum: wp.array2d[Any],
+    part_max: wp.array2d[Any],
+    part_arg: wp.array2d[wp.int32],
+    # outputs
+    out_sum: wp.array2d[Any],
+    out_max: wp.array2d[Any],
+    out_arg: wp.array2d[wp.int32],
+):
+    """Fewer lanes: out lane j combines in lanes j, j + out_lanes, ..."""
+    r, j = wp.tid()
+    acc, best, arg = combine_lanes(part_sum, part_max, part_arg, r, j, out_sum.shape[1])
+    out_sum[r, j] = acc
+    out_max[r, j] = best
+    out_arg[r, j] = arg
 
 
 @wp.kernel
@@ -62,21 +138,10 @@ def channel_pool_finish(
     mx: wp.array[Any],
     arg: wp.array[wp.int32],
 ):
-    """Combine the lanes in lane order; a tie goes to the lowest pixel index."""
     r = wp.tid()
-    acc = avg.dtype(0.0)
-    best = mx.dtype(-wp.inf)
-    best_arg = int(-1)
-    for lane in range(part_sum.shape[1]):
-        acc += part_sum[r, lane]
-        a = part_arg[r, lane]
-        if a >= 0:
-            v = part_max[r, lane]
-            if best_arg < 0 or takes_max(v, best) or (v == best and a < best_arg):
-                best = v
-                best_arg = a
-    avg[r] = acc / avg.dtype(count)
-    mx[r] = best
+    acc, best, best_arg = combine_lanes(part_sum, part_max, part_arg, r, 0, 1)
+    avg[r] = avg.dtype(acc / part_sum.dtype(count))
+    mx[r] = mx.dtype(best)
     arg[r] = best_arg
 
 
@@ -85,161 +150,299 @@ def channel_pool_backward(
     grad_avg: wp.array[Any],
     grad_max: wp.array[Any],
     arg: wp.array[wp.int32],
+    count: int,
     # outputs
-    grad_x: wp.array2d[Any],
+    grad_x: wp.array[Any],
 ):
-    r, i = wp.tid()
-    g = grad_avg[r] / grad_x.dtype(grad_x.shape[1])
-    if i == arg[r]:
+    """Flat over [rows, count]: grad_avg / count everywhere, plus grad_max at the row's arg-max (grads in A)."""
+    i = wp.tid()
+    r = i / count
+    g = grad_avg[r] / grad_avg.dtype(count)
+    if i - r * count == arg[r]:
         g += grad_max[r]
-    grad_x[r, i] = g
+    grad_x[i] = grad_x.dtype(g)
 
 
 @wp.kernel
-def spatial_pool_forward(
+def spatial_pool_partials(
     x: wp.array3d[Any],
     scale: wp.array2d[Any],
+    group_size: int,
+    # outputs
+    part_sum: wp.array3d[Any],
+    part_max: wp.array3d[Any],
+    part_arg: wp.array3d[wp.int32],
+):
+    """Channel group g of pixel p: sum, max and arg-max over channels [g * size, (g + 1) * size) of x * scale.
+
+    scale with no rows means 1. Neighbouring threads read neighbouring pixels.
+    """
+    b, g, p = wp.tid()
+    c = g * group_size
+    end = wp.min(c + group_size, x.shape[1])
+    has_scale = scale.shape[0] > 0
+    acc = part_sum.dtype(0.0)
+    best = part_max.dtype(-wp.inf)
+    arg = int(-1)
+    while c + 3 < end:
+        v0 = part_sum.dtype(x[b, c, p])
+        v1 = part_sum.dtype(x[b, c + 1, p])
+        v2 = part_sum.dtype(x[b, c + 2, p])
+        v3 = part_sum.dtype(x[b, c + 3, p])
+        if has_scale:
+            v0, v1, v2, v3 = v0 * scale[b, c], v1 * scale[b, c + 1], v2 * scale[b, c + 2], v3 * scale[b, c + 3]
+        acc, best, arg = pool_step(v0, c, acc, best, arg)
+        acc, best, arg = pool_step(v1, c + 1, acc, best, arg)
+        acc, best, arg = pool_step(v2, c + 2, acc, best, arg)
+        acc, best, arg = pool_step(v3, c + 3, acc, best, arg)
+        c += UNROLL
+    while c < end:
+        v = part_sum.dtype(x[b, c, p])
+        if has_scale:
+            v = v * scale[b, c]
+        acc, best, arg = pool_step(v, c, acc, best, arg)
+        c += 1
+    part_sum[b, g, p] = acc
+    part_max[b, g, p] = best
+    part_arg[b, g, p] = arg
+
+
+@wp.kernel
+def spatial_pool_finish(
+    part_sum: wp.array3d[Any],
+    part_max: wp.array3d[Any],
+    part_arg: wp.array3d[wp.int32],
+    channels: int,
     # outputs
     out: wp.array3d[Any],
     arg: wp.array2d[wp.int32],
 ):
-    """out[b, 0, p] = mean_c, out[b, 1, p] = max_c of x * scale (scale with no rows: 1); arg = channel of the max."""
+    """out[b, 0, p] = mean, out[b, 1, p] = max over the channel groups in order; arg = channel of the max."""
     b, p = wp.tid()
-    channels = x.shape[1]
-    acc = out.dtype(0.0)
-    best = out.dtype(-wp.inf)
-    best_c = int(0)
-    for c in range(channels):
-        v = x[b, c, p]
-        if scale.shape[0] > 0:
-            v = v * scale[b, c]
-        acc += v
-        if c == 0 or takes_max(v, best):
-            best = v
-            best_c = c
-    out[b, 0, p] = acc / out.dtype(channels)
-    out[b, 1, p] = best
-    arg[b, p] = best_c
+    acc = part_sum.dtype(0.0)
+    best = part_max.dtype(-wp.inf)
+    best_arg = int(-1)
+    for g in range(part_sum.shape[1]):
+        acc += part_sum[b, g, p]
+        best, best_arg = merge_max(part_max[b, g, p], part_arg[b, g, p], best, best_arg)
+    out[b, 0, p] = out.dtype(acc / part_sum.dtype(channels))
+    out[b, 1, p] = out.dtype(best)
+    arg[b, p] = best_arg
 
 
 @wp.func
-def spatial_pool_weight(grad_out: wp.array3d[Any], arg: wp.array2d[wp.int32], b: int, c: int, p: int, channels: int):
-    """d(pool output)/d(x * scale)[b, c, p] contracted with grad_out."""
-    g = grad_out[b, 0, p] / grad_out.dtype(channels)
-    if arg[b, p] == c:
-        g += grad_out[b, 1, p]
+def pool_weight(
+    grad_out: wp.array[Any], arg: wp.array[wp.int32], b: int, c: int, p: int, channels: int, pixels: int, like: Any
+):
+    """d(spatial pool output)/d(x * scale)[b, c, p] contracted with grad_out (flat [B, 2, HW]), in like's dtype."""
+    g = like.dtype(grad_out[(2 * b) * pixels + p]) / like.dtype(channels)
+    if arg[b * pixels + p] == c:
+        g += like.dtype(grad_out[(2 * b + 1) * pixels + p])
     return g
 
 
 @wp.kernel
 def spatial_pool_backward_x(
-    grad_out: wp.array3d[Any],
-    scale: wp.array2d[Any],
-    arg: wp.array2d[wp.int32],
+    grad_out: wp.array[Any],
+    scale: wp.array[Any],
+    arg: wp.array[wp.int32],
+    channels: int,
+    pixels: int,
     # outputs
-    grad_x: wp.array3d[Any],
+    grad_x: wp.array[Any],
 ):
-    b, c, p = wp.tid()
-    g = spatial_pool_weight(grad_out, arg, b, c, p, grad_x.shape[1])
+    """Flat over [B, C, HW]: d out / d x = (grad_mean / C + grad_max at the arg-max channel) * scale[b, c]."""
+    i = wp.tid()
+    row = i / pixels
+    p = i - row * pixels
+    b = row / channels
+    c = row - b * channels
+    g = pool_weight(grad_out, arg, b, c, p, channels, pixels, scale)
     if scale.shape[0] > 0:
-        g = g * scale[b, c]
-    grad_x[b, c, p] = g
+        g = g * scale[row]
+    grad_x[i] = grad_x.dtype(g)
 
 
 @wp.kernel
 def spatial_scale_grad_partials(
-    x: wp.array3d[Any],
-    grad_out: wp.array3d[Any],
-    arg: wp.array2d[wp.int32],
+    x: wp.array[Any],
+    grad_out: wp.array[Any],
+    arg: wp.array[wp.int32],
+    channels: int,
+    pixels: int,
     lanes: int,
     # outputs
-    part: wp.array3d[Any],
+    part: wp.array2d[Any],
 ):
-    """Lane sums over pixels of x * d(pool)/d(x * scale): the channel-scale gradient, per lane."""
-    b, c, lane = wp.tid()
+    """Lane sums over pixels of x * d(pool)/d(x * scale), per row (b, c): the channel-scale gradient."""
+    row, lane = wp.tid()
+    b = row / channels
+    c = row - b * channels
+    base = row * pixels
     acc = part.dtype(0.0)
-    for p in range(lane, x.shape[2], lanes):
-        acc += x[b, c, p] * spatial_pool_weight(grad_out, arg, b, c, p, x.shape[1])
-    part[b, c, lane] = acc
+    p = lane
+    while p + 3 * lanes < pixels:
+        x0, x1, x2, x3 = x[base + p], x[base + p + lanes], x[base + p + 2 * lanes], x[base + p + 3 * lanes]
+        w0 = pool_weight(grad_out, arg, b, c, p, channels, pixels, part)
+        w1 = pool_weight(grad_out, arg, b, c, p + lanes, channels, pixels, part)
+        w2 = pool_weight(grad_out, arg, b, c, p + 2 * lanes, channels, pixels, part)
+        w3 = pool_weight(grad_out, arg, b, c, p + 3 * lanes, channels, pixels, part)
+        acc += part.dtype(x0) * w0
+        acc += part.dtype(x1) * w1
+        acc += part.dtype(x2) * w2
+        acc += part.dtype(x3) * w3
+        p += UNROLL * lanes
+    while p < pixels:
+        acc += part.dtype(x[base + p]) * pool_weight(grad_out, arg, b, c, p, channels, pixels, part)
+        p += lanes
+    part[row, lane] = acc
 
 
 @wp.kernel
 def apply_channel_grad_partials(
-    grad_y: wp.array3d[Any],
-    x: wp.array3d[Any],
+    grad_y: wp.array2d[Any],
+    x: wp.array2d[Any],
     spatial_scale: wp.array2d[Any],
+    channels: int,
     lanes: int,
     # outputs
-    part: wp.array3d[Any],
+    part: wp.array2d[Any],
 ):
-    """Lane sums over pixels of grad_y * x * spatial_scale: the channel-scale gradient of cbam_apply."""
-    b, c, lane = wp.tid()
+    """Lane sums over pixels of grad_y * x * spatial_scale per row (b, c): the channel-scale gradient of cbam_apply."""
+    row, lane = wp.tid()
+    b = row / channels
+    n = x.shape[1]
     acc = part.dtype(0.0)
-    for p in range(lane, x.shape[2], lanes):
-        acc += grad_y[b, c, p] * x[b, c, p] * spatial_scale[b, p]
-    part[b, c, lane] = acc
+    p = lane
+    while p + 3 * lanes < n:
+        g0, g1, g2, g3 = grad_y[row, p], grad_y[row, p + lanes], grad_y[row, p + 2 * lanes], grad_y[row, p + 3 * lanes]
+        x0, x1, x2, x3 = x[row, p], x[row, p + lanes], x[row, p + 2 * lanes], x[row, p + 3 * lanes]
+        s0, s1 = spatial_scale[b, p], spatial_scale[b, p + lanes]
+        s2, s3 = spatial_scale[b, p + 2 * lanes], spatial_scale[b, p + 3 * lanes]
+        acc += part.dtype(g0) * part.dtype(x0) * s0
+        acc += part.dtype(g1) * part.dtype(x1) * s1
+        acc += part.dtype(g2) * part.dtype(x2) * s2
+        acc += part.dtype(g3) * part.dtype(x3) * s3
+        p += UNROLL * lanes
+    while p < n:
+        acc += part.dtype(grad_y[row, p]) * part.dtype(x[row, p]) * spatial_scale[b, p]
+        p += lanes
+    part[row, lane] = acc
 
 
 @wp.kernel
 def sum_lanes(
-    part: wp.array3d[Any],
+    part: wp.array2d[Any],
     # outputs
     out: wp.array2d[Any],
 ):
-    b, c = wp.tid()
+    """Fewer lanes of partial sums: out lane j adds in lanes j, j + out_lanes, ... in lane order."""
+    r, j = wp.tid()
+    step = out.shape[1]
+    n = part.shape[1]
     acc = out.dtype(0.0)
-    for lane in range(part.shape[2]):
-        acc += part[b, c, lane]
-    out[b, c] = acc
+    i = j
+    while i + 3 * step < n:
+        s0, s1, s2, s3 = part[r, i], part[r, i + step], part[r, i + 2 * step], part[r, i + 3 * step]
+        acc = acc + s0 + s1 + s2 + s3
+        i += UNROLL * step
+    while i < n:
+        acc += part[r, i]
+        i += step
+    out[r, j] = acc
 
 
 @wp.kernel
 def cbam_apply_forward(
-    x: wp.array3d[Any],
-    channel_scale: wp.array2d[Any],
-    spatial_scale: wp.array2d[Any],
+    x: wp.array[Any],
+    channel_scale: wp.array[Any],
+    spatial_scale: wp.array[Any],
+    channels: int,
+    pixels: int,
     # outputs
-    out: wp.array3d[Any],
+    out: wp.array[Any],
 ):
-    """out = x * channel_scale[b, c] * spatial_scale[b, p] (also the x-gradient, with x = grad_out)."""
-    b, c, p = wp.tid()
-    out[b, c, p] = x[b, c, p] * channel_scale[b, c] * spatial_scale[b, p]
+    """Flat over [B, C, HW]: out = x * channel_scale[b, c] * spatial_scale[b, p] (also the x-gradient, x = grad_y)."""
+    i = wp.tid()
+    row = i / pixels
+    b = row / channels
+    p = i - row * pixels
+    out[i] = out.dtype(channel_scale.dtype(x[i]) * channel_scale[row] * spatial_scale[b * pixels + p])
 
 
 @wp.kernel
-def apply_spatial_grad(
+def apply_spatial_grad_partials(
     grad_y: wp.array3d[Any],
     x: wp.array3d[Any],
     channel_scale: wp.array2d[Any],
+    group_size: int,
     # outputs
-    grad_spatial: wp.array2d[Any],
+    part: wp.array3d[Any],
 ):
-    """d spatial_scale[b, p] = sum over channels of grad_y * x * channel_scale, in channel order."""
+    """Channel group g of pixel p: sum over its channels of grad_y * x * channel_scale (d spatial_scale, partial)."""
+    b, g, p = wp.tid()
+    c = g * group_size
+    end = wp.min(c + group_size, x.shape[1])
+    acc = part.dtype(0.0)
+    while c + 3 < end:
+        g0, g1, g2, g3 = grad_y[b, c, p], grad_y[b, c + 1, p], grad_y[b, c + 2, p], grad_y[b, c + 3, p]
+        x0, x1, x2, x3 = x[b, c, p], x[b, c + 1, p], x[b, c + 2, p], x[b, c + 3, p]
+        acc += part.dtype(g0) * part.dtype(x0) * channel_scale[b, c]
+        acc += part.dtype(g1) * part.dtype(x1) * channel_scale[b, c + 1]
+        acc += part.dtype(g2) * part.dtype(x2) * channel_scale[b, c + 2]
+        acc += part.dtype(g3) * part.dtype(x3) * channel_scale[b, c + 3]
+        c += UNROLL
+    while c < end:
+        acc += part.dtype(grad_y[b, c, p]) * part.dtype(x[b, c, p]) * channel_scale[b, c]
+        c += 1
+    part[b, g, p] = acc
+
+
+@wp.kernel
+def sum_groups(
+    part: wp.array3d[Any],
+    # outputs
+    out: wp.array2d[Any],
+):
+    """out[b, p] = sum over the groups g of part[b, g, p], in group order."""
     b, p = wp.tid()
-    acc = grad_spatial.dtype(0.0)
-    for c in range(x.shape[1]):
-        acc += grad_y[b, c, p] * x[b, c, p] * channel_scale[b, c]
-    grad_spatial[b, p] = acc
+    acc = out.dtype(0.0)
+    for g in range(part.shape[1]):
+        acc += part[b, g, p]
+    out[b, p] = acc
 
 
-# Typed instances of the generic kernels, created before any launch (one module build).
-FLOAT_TYPES = (wp.float32, wp.float64)
-
-
-def _typed(kernel, *names):
-    return {t: wp.overload(kernel, {n: (ann(t)) for n, ann in names}) for t in FLOAT_TYPES}
-
-
+# Typed instances, created before any launch (one module build): data dtype T, accumulator dtype A.
+DTYPES = ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32), (wp.float64, wp.float64))
 A1, A2, A3 = (lambda t: wp.array[t]), (lambda t: wp.array2d[t]), (lambda t: wp.array3d[t])
-CHANNEL_POOL_PARTIALS = _typed(channel_pool_partials, ("x", A2), ("part_sum", A2), ("part_max", A2))
-CHANNEL_POOL_FINISH = _typed(channel_pool_finish, ("part_sum", A2), ("part_max", A2), ("avg", A1), ("mx", A1))
-CHANNEL_POOL_BACKWARD = _typed(channel_pool_backward, ("grad_avg", A1), ("grad_max", A1), ("grad_x", A2))
-SPATIAL_POOL_FORWARD = _typed(spatial_pool_forward, ("x", A3), ("scale", A2), ("out", A3))
-SPATIAL_POOL_BACKWARD_X = _typed(spatial_pool_backward_x, ("grad_out", A3), ("scale", A2), ("grad_x", A3))
-SPATIAL_SCALE_GRAD_PARTIALS = _typed(spatial_scale_grad_partials, ("x", A3), ("grad_out", A3), ("part", A3))
-APPLY_CHANNEL_GRAD_PARTIALS = _typed(
-    apply_channel_grad_partials, ("grad_y", A3), ("x", A3), ("spatial_scale", A2), ("part", A3)
+
+
+def _typed(kernel, data=(), acc=()):
+    """{T: overload} with the named (argument, array kind) pairs of dtype T (data) or A (accumulators)."""
+    return {
+        t: wp.overload(kernel, {**{n: kind(t) for n, kind in data}, **{n: kind(a) for n, kind in acc}})
+        for t, a in DTYPES
+    }
+
+
+CHANNEL_POOL_PARTIALS = _typed(channel_pool_partials, [("x", A2)], [("part_sum", A2), ("part_max", A2)])
+CHANNEL_POOL_COMBINE = _typed(
+    channel_pool_combine, (), [("part_sum", A2), ("part_max", A2), ("out_sum", A2), ("out_max", A2)]
 )
-SUM_LANES = _typed(sum_lanes, ("part", A3), ("out", A2))
-CBAM_APPLY_FORWARD = _typed(cbam_apply_forward, ("x", A3), ("channel_scale", A2), ("spatial_scale", A2), ("out", A3))
-APPLY_SPATIAL_GRAD = _typed(apply_spatial_grad, ("grad_y", A3), ("x", A3), ("channel_scale", A2), ("grad_spatial", A2))
+CHANNEL_POOL_FINISH = _typed(channel_pool_finish, [("avg", A1), ("mx", A1)], [("part_sum", A2), ("part_max", A2)])
+CHANNEL_POOL_BACKWARD = _typed(channel_pool_backward, [("grad_x", A1)], [("grad_avg", A1), ("grad_max", A1)])
+SPATIAL_POOL_PARTIALS = _typed(spatial_pool_partials, [("x", A3)], [("scale", A2), ("part_sum", A3), ("part_max", A3)])
+SPATIAL_POOL_FINISH = _typed(spatial_pool_finish, [("out", A3)], [("part_sum", A3), ("part_max", A3)])
+SPATIAL_POOL_BACKWARD_X = _typed(spatial_pool_backward_x, [("grad_out", A1), ("grad_x", A1)], [("scale", A1)])
+SPATIAL_SCALE_GRAD_PARTIALS = _typed(spatial_scale_grad_partials, [("x", A1), ("grad_out", A1)], [("part", A2)])
+APPLY_CHANNEL_GRAD_PARTIALS = _typed(
+    apply_channel_grad_partials, [("grad_y", A2), ("x", A2)], [("spatial_scale", A2), ("part", A2)]
+)
+SUM_LANES = _typed(sum_lanes, (), [("part", A2), ("out", A2)])
+CBAM_APPLY_FORWARD = _typed(
+    cbam_apply_forward, [("x", A1), ("out", A1)], [("channel_scale", A1), ("spatial_scale", A1)]
+)
+APPLY_SPATIAL_GRAD_PARTIALS = _typed(
+    apply_spatial_grad_partials, [("grad_y", A3), ("x", A3)], [("channel_scale", A2), ("part", A3)]
+)
+SUM_GROUPS = _typed(sum_groups, (), [("part", A3), ("out", A2)])

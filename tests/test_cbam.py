@@ -3,10 +3,20 @@ import math
 import pytest
 import torch
 
+import attbev_warp.ops.cbam as cbam_ops
 from attbev_warp import ops
 from attbev_warp.nn import CBAM, CBAMFuser, ConvFuser, cbam_reference
 
-SHAPES = [(1, 1, 1, 1), (2, 3, 5, 7), (1, 17, 33, 20), (3, 300, 2, 3)]
+SHAPES = [(1, 1, 1, 1), (2, 3, 5, 7), (1, 17, 33, 20), (3, 300, 2, 3), (1, 9, 30, 31)]
+
+
+@pytest.fixture(params=["default", "few-threads"])
+def passes(request, monkeypatch):
+    """Default: many lanes/groups per row (combine passes run); few-threads: 32 lanes and one channel group,
+    so each thread walks many elements (the unrolled loops and their tails run)."""
+    if request.param == "few-threads":
+        monkeypatch.setattr(cbam_ops, "THREADS", 64)
+    return request.param
 
 
 def rand(shape, device, dtype=torch.float64, seed=0):
@@ -19,7 +29,7 @@ def scales(x, seed=1):
 
 
 @pytest.mark.parametrize("shape", SHAPES)
-def test_ops_match_reference(device, shape):
+def test_ops_match_reference(device, shape, passes):
     x = rand(shape, device)
     cs, ss = scales(x)
     for got, want in zip(ops.channel_pool(x), ops.channel_pool_reference(x)):
@@ -29,8 +39,8 @@ def test_ops_match_reference(device, shape):
     torch.testing.assert_close(ops.cbam_apply(x, cs, ss), ops.cbam_apply_reference(x, cs, ss))
 
 
-@pytest.mark.parametrize("shape", [(1, 1, 1, 1), (2, 3, 4, 5)])
-def test_gradcheck(device, shape):
+@pytest.mark.parametrize("shape", [(1, 1, 1, 1), (2, 3, 4, 5), (1, 9, 12, 13)])
+def test_gradcheck(device, shape, passes):
     x = rand(shape, device).requires_grad_(True)
     cs, ss = (t.requires_grad_(True) for t in scales(x.detach()))
     assert torch.autograd.gradcheck(lambda t: ops.channel_pool(t), (x,))
@@ -39,13 +49,24 @@ def test_gradcheck(device, shape):
     assert torch.autograd.gradcheck(lambda t, s, q: ops.cbam_apply(t, s, q), (x, cs, ss))
 
 
-def test_max_gradient_goes_to_lowest_index_on_ties(device):
+def test_max_gradient_goes_to_lowest_index_on_ties(device, passes):
     x = torch.tensor([[[[1.0, 3.0], [3.0, 0.0]], [[2.0, 2.0], [2.0, 2.0]]]], device=device, requires_grad=True)
     ops.channel_pool(x).max.sum().backward()
     assert x.grad.flatten().tolist() == [0, 1, 0, 0, 1, 0, 0, 0]
     y = torch.tensor([[[[5.0]], [[5.0]], [[1.0]]]], device=device, requires_grad=True)
     ops.spatial_pool(y)[:, 1].sum().backward()
     assert y.grad.flatten().tolist() == [1.0, 0.0, 0.0]  # max over channels: the first of the tied 5s
+    # Ties spread over lanes and channel groups: the lowest pixel / channel index still wins.
+    z = torch.zeros((1, 40, 20, 20), device=device)
+    z[0, :, [3, 7], [5, 1]] = 2.0  # pixels 65 and 141 of every channel
+    z[0, [11, 30]] = 3.0
+    z.requires_grad_(True)
+    pooled = ops.channel_pool(z)
+    assert pooled.max[0, 0] == 2.0 and pooled.max[0, 11] == 3.0
+    (pooled.max.sum() + ops.spatial_pool(z)[:, 1].sum()).backward()
+    assert z.grad[0, 0].flatten().nonzero().flatten().tolist() == [65]
+    assert z.grad[0, 11].flatten().nonzero().flatten().tolist() == list(range(400))  # argmax pixel 0 + every pixel's max
+    assert z.grad[0, 30].flatten().nonzero().numel() == 1
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32])

@@ -64,6 +64,8 @@ def stream_scope(t: torch.Tensor):
 
 
 _WP_DTYPES = {
+    torch.float16: wp.float16,
+    torch.bfloat16: wp.bfloat16,
     torch.float32: wp.float32,
     torch.float64: wp.float64,
     torch.int32: wp.int32,

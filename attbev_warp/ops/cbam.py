@@ -1,8 +1,8 @@
 """CBAM attention pools as fused Warp ops: channel_pool, spatial_pool, cbam_apply (differentiable).
 
-Every op reads ``x [B, C, H, W]`` (any float dtype; float16/bfloat16 are computed in
-float32 and returned in their dtype; a non-contiguous or channels-last ``x`` is
-copied to contiguous first). Reductions use a fixed order and no float atomics, so
+Every op reads ``x [B, C, H, W]`` in its own dtype (float16/bfloat16 are read as they
+are and accumulated in float32; results come back in x's dtype; a non-contiguous or
+channels-last ``x`` is copied to contiguous first). Reductions use a fixed order and no float atomics, so
 outputs and gradients are bit-identical run to run. A max's gradient goes to one
 arg-max element: the lowest index among ties. NaN in ``x`` propagates (a NaN is the
 max, as in ``torch.amax``).
@@ -18,7 +18,10 @@ from torch import Tensor
 from attbev_warp.kernels import cbam as K
 from attbev_warp.ops import _checks, _warp
 
-MAX_LANES = 256  # partial sums per (b, c) row in the first pass of an H*W reduction
+THREADS = 1 << 18  # threads a first reduction pass aims for (an H100 keeps 270k resident)
+MAX_LANES = 1024  # partials per row in the first pass of an H*W reduction
+FINISH_LANES = 32  # partials per row left for the last pass (first combined down to this many)
+MAX_GROUPS = 32  # channel groups per pixel in the first pass of a reduction over C
 
 
 class ChannelPool(NamedTuple):
@@ -28,12 +31,9 @@ class ChannelPool(NamedTuple):
     max: Tensor
 
 
-def _compute_dtype(x: Tensor) -> torch.dtype:
-    return x.dtype if x.dtype in (torch.float32, torch.float64) else torch.float32
-
-
-def _compute(x: Tensor) -> Tensor:
-    return x.to(_compute_dtype(x)).contiguous()
+def _acc_dtype(x: Tensor) -> torch.dtype:
+    """Accumulators and scales: float32 for the half types, else x's dtype."""
+    return torch.float64 if x.dtype == torch.float64 else torch.float32
 
 
 def _check_map(x) -> None:
@@ -46,8 +46,28 @@ def _check_scale(name: str, t, shape: tuple[int, ...], x: Tensor) -> None:
         raise ValueError(f"{name} must have shape {list(shape)} for x of shape {list(x.shape)}, got {list(t.shape)}")
 
 
-def _lanes(hw: int) -> int:
-    return max(1, min(MAX_LANES, hw))
+def _lanes(rows: int, n: int) -> int:
+    """Partials per row for a reduction of rows x n: enough threads in total, at most n per row."""
+    return max(1, min(n, MAX_LANES, max(FINISH_LANES, THREADS // max(rows, 1))))
+
+
+def _groups(batch: int, channels: int, pixels: int) -> tuple[int, int]:
+    """(groups, channels per group) for a reduction over C at each of batch x pixels."""
+    size = -(-channels // max(1, min(channels, MAX_GROUPS, THREADS // max(batch * pixels, 1))))
+    return -(-channels // size), size
+
+
+def _sum_rows(part: Tensor, like: Tensor) -> Tensor:
+    """[R, L] lane partials -> [R] (two passes when L > FINISH_LANES), in lane order."""
+    wt = _warp.wp_dtype(like.dtype)
+    rows, lanes = part.shape
+    if lanes > FINISH_LANES:
+        fewer = part.new_empty((rows, FINISH_LANES))
+        _warp.launch(K.SUM_LANES[wt], (rows, FINISH_LANES), [part], [fewer], like)
+        part = fewer
+    out = part.new_empty((rows, 1))
+    _warp.launch(K.SUM_LANES[wt], (rows, 1), [part], [out], like)
+    return out.view(rows)
 
 
 # --- channel_pool -------------------------------------------------------------------------
@@ -56,25 +76,34 @@ def _lanes(hw: int) -> int:
 def channel_pool(x: Tensor) -> ChannelPool:
     """Mean and max of x over H*W per (b, c), in one pass over x. Returns :class:`ChannelPool` in x's dtype."""
     _check_map(x)
-    avg, mx, _ = torch.ops.attbev.channel_pool(_compute(x))
-    return ChannelPool(avg.to(x.dtype), mx.to(x.dtype))
+    avg, mx, _ = torch.ops.attbev.channel_pool(x.contiguous())
+    return ChannelPool(avg, mx)
 
 
 @torch.library.custom_op("attbev::channel_pool", mutates_args=())
 def _channel_pool_op(x: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     """(avg [B, C], max [B, C], arg int32 [B, C] = flat pixel index of the max)."""
     b, c, h, w = x.shape
-    rows, hw, lanes = b * c, h * w, _lanes(h * w)
+    rows, hw = b * c, h * w
+    lanes = _lanes(rows, hw)
     avg, mx = x.new_empty((b, c)), x.new_empty((b, c))
     arg = torch.empty((b, c), dtype=torch.int32, device=x.device)
     if rows == 0:
         return avg, mx, arg
-    part_sum, part_max = x.new_empty((rows, lanes)), x.new_empty((rows, lanes))
-    part_arg = torch.empty((rows, lanes), dtype=torch.int32, device=x.device)
+
+    def partials(n):  # (sum, max, arg-max) per (row, lane)
+        acc = dict(dtype=_acc_dtype(x), device=x.device)
+        return torch.empty((rows, n), **acc), torch.empty((rows, n), **acc), torch.empty((rows, n), dtype=torch.int32, device=x.device)
+
     wt = _warp.wp_dtype(x.dtype)
+    part = partials(lanes)
     with _warp.stream_scope(x):
-        _warp.launch(K.CHANNEL_POOL_PARTIALS[wt], (rows, lanes), [x.view(rows, hw), lanes], [part_sum, part_max, part_arg], x)
-        _warp.launch(K.CHANNEL_POOL_FINISH[wt], rows, [part_sum, part_max, part_arg, hw], [avg.view(-1), mx.view(-1), arg.view(-1)], x)
+        _warp.launch(K.CHANNEL_POOL_PARTIALS[wt], (rows, lanes), [x.view(rows, hw), lanes], list(part), x)
+        if lanes > FINISH_LANES:
+            fewer = partials(FINISH_LANES)
+            _warp.launch(K.CHANNEL_POOL_COMBINE[wt], (rows, FINISH_LANES), list(part), list(fewer), x)
+            part = fewer
+        _warp.launch(K.CHANNEL_POOL_FINISH[wt], rows, [*part, hw], [avg.view(-1), mx.view(-1), arg.view(-1)], x)
     return avg, mx, arg
 
 
@@ -87,16 +116,17 @@ def _(x):
 @torch.library.custom_op("attbev::channel_pool_backward", mutates_args=())
 def _channel_pool_backward_op(grad_avg: Tensor, grad_max: Tensor, arg: Tensor, hw: int) -> Tensor:
     b, c = arg.shape
-    grad_x = grad_avg.new_empty((b * c, hw))
+    grad_x = grad_avg.new_empty((b, c, hw))
+    acc = _acc_dtype(grad_avg)
     with _warp.stream_scope(grad_avg):
         _warp.launch(
             K.CHANNEL_POOL_BACKWARD[_warp.wp_dtype(grad_avg.dtype)],
-            (b * c, hw),
-            [grad_avg.contiguous().view(-1), grad_max.contiguous().view(-1), arg.view(-1)],
-            [grad_x],
+            b * c * hw,
+            [grad_avg.to(acc).contiguous().view(-1), grad_max.to(acc).contiguous().view(-1), arg.view(-1), hw],
+            [grad_x.view(-1)],
             grad_avg,
         )
-    return grad_x.view(b, c, hw)
+    return grad_x
 
 
 @_channel_pool_backward_op.register_fake
@@ -129,35 +159,39 @@ def channel_pool_reference(x: Tensor) -> ChannelPool:
 def spatial_pool(x: Tensor, channel_scale: Optional[Tensor] = None) -> Tensor:
     """[B, 2, H, W]: mean (channel 0) and max (channel 1) over C of x * channel_scale, never materialising the product.
 
-    channel_scale: [B, C] or None (1). Differentiable in x and channel_scale.
+    channel_scale: [B, C] or None (1); the product is taken in float32 for half x. Differentiable
+    in x and channel_scale. Returns x's dtype.
     """
     _check_map(x)
     if channel_scale is not None:
         _check_scale("channel_scale", channel_scale, tuple(x.shape[:2]), x)
-        channel_scale = channel_scale.to(_compute_dtype(x)).contiguous()
-    out, _ = torch.ops.attbev.spatial_pool(_compute(x), channel_scale)
-    return out.to(x.dtype)
+        channel_scale = channel_scale.to(_acc_dtype(x)).contiguous()
+    out, _ = torch.ops.attbev.spatial_pool(x.contiguous(), channel_scale)
+    return out
 
 
 def _no_scale(x: Tensor) -> Tensor:
-    return x.new_empty((0, x.shape[1]))
+    return torch.empty((0, x.shape[1]), dtype=_acc_dtype(x), device=x.device)
 
 
 @torch.library.custom_op("attbev::spatial_pool", mutates_args=())
 def _spatial_pool_op(x: Tensor, channel_scale: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
     """(out [B, 2, H, W], arg int32 [B, H, W] = channel of the max)."""
     b, c, h, w = x.shape
+    hw = h * w
     out = x.new_empty((b, 2, h, w))
     arg = torch.empty((b, h, w), dtype=torch.int32, device=x.device)
+    if c == 0:
+        return out, arg
     scale = _no_scale(x) if channel_scale is None else channel_scale
+    groups, size = _groups(b, c, hw)
+    acc = dict(dtype=_acc_dtype(x), device=x.device)
+    part = (torch.empty((b, groups, hw), **acc), torch.empty((b, groups, hw), **acc),
+            torch.empty((b, groups, hw), dtype=torch.int32, device=x.device))
+    wt = _warp.wp_dtype(x.dtype)
     with _warp.stream_scope(x):
-        _warp.launch(
-            K.SPATIAL_POOL_FORWARD[_warp.wp_dtype(x.dtype)],
-            (b, h * w),
-            [x.view(b, c, h * w), scale],
-            [out.view(b, 2, h * w), arg.view(b, h * w)],
-            x,
-        )
+        _warp.launch(K.SPATIAL_POOL_PARTIALS[wt], (b, groups, hw), [x.view(b, c, hw), scale, size], list(part), x)
+        _warp.launch(K.SPATIAL_POOL_FINISH[wt], (b, hw), [*part, c], [out.view(b, 2, hw), arg.view(b, hw)], x)
     return out, arg
 
 
@@ -173,26 +207,28 @@ def _spatial_pool_backward_op(
 ) -> Tuple[Tensor, Tensor]:
     """(grad_x [B, C, H, W], grad_scale [B, C], or [0, C] when there is no scale)."""
     b, c, h, w = x.shape
-    hw, lanes = h * w, _lanes(h * w)
-    g = grad_out.contiguous().view(b, 2, hw)
+    hw = h * w
+    g = grad_out.to(x.dtype).contiguous().view(-1)
     scale = _no_scale(x) if channel_scale is None else channel_scale
     grad_x = torch.empty_like(x)
-    grad_scale = x.new_empty((0 if channel_scale is None else b, c))
+    grad_scale = torch.empty((0 if channel_scale is None else b, c), dtype=_acc_dtype(x), device=x.device)
     wt = _warp.wp_dtype(x.dtype)
     with _warp.stream_scope(x):
-        _warp.launch(K.SPATIAL_POOL_BACKWARD_X[wt], (b, c, hw), [g, scale, arg.view(b, hw)], [grad_x.view(b, c, hw)], x)
-        if channel_scale is not None:
-            part = x.new_empty((b, c, lanes))
+        _warp.launch(K.SPATIAL_POOL_BACKWARD_X[wt], x.numel(), [g, scale.view(-1), arg.view(-1), c, hw], [grad_x.view(-1)], x)
+        if channel_scale is not None and x.numel():
+            lanes = _lanes(b * c, hw)
+            part = torch.empty((b * c, lanes), dtype=_acc_dtype(x), device=x.device)
             _warp.launch(
-                K.SPATIAL_SCALE_GRAD_PARTIALS[wt], (b, c, lanes), [x.view(b, c, hw), g, arg.view(b, hw), lanes], [part], x
+                K.SPATIAL_SCALE_GRAD_PARTIALS[wt], (b * c, lanes), [x.view(-1), g, arg.view(-1), c, hw, lanes], [part], x
             )
-            _warp.launch(K.SUM_LANES[wt], (b, c), [part], [grad_scale], x)
+            grad_scale = _sum_rows(part, x).view(b, c)
     return grad_x, grad_scale
 
 
 @_spatial_pool_backward_op.register_fake
 def _(grad_out, x, channel_scale, arg):
-    return torch.empty_like(x), x.new_empty((0 if channel_scale is None else x.shape[0], x.shape[1]))
+    shape = (0 if channel_scale is None else x.shape[0], x.shape[1])
+    return torch.empty_like(x), x.new_empty(shape, dtype=_acc_dtype(x))
 
 
 def _spatial_pool_setup(ctx, inputs, output):
@@ -222,29 +258,35 @@ def spatial_pool_reference(x: Tensor, channel_scale: Optional[Tensor] = None) ->
 def cbam_apply(x: Tensor, channel_scale: Tensor, spatial_scale: Tensor) -> Tensor:
     """x * channel_scale[:, :, None, None] * spatial_scale in one pass over x (x's dtype, contiguous).
 
-    channel_scale: [B, C]; spatial_scale: [B, 1, H, W]. Differentiable in all three.
+    channel_scale: [B, C]; spatial_scale: [B, 1, H, W] (multiplied in float32 for half x).
+    Differentiable in all three.
     """
     _check_map(x)
     b, c, h, w = x.shape
     _check_scale("channel_scale", channel_scale, (b, c), x)
     _check_scale("spatial_scale", spatial_scale, (b, 1, h, w), x)
-    dt = _compute_dtype(x)
-    cs, ss = channel_scale.to(dt).contiguous(), spatial_scale.to(dt).contiguous()
-    return torch.ops.attbev.cbam_apply(_compute(x), cs, ss).to(x.dtype)
+    acc = _acc_dtype(x)
+    cs, ss = channel_scale.to(acc).contiguous(), spatial_scale.to(acc).contiguous()
+    return torch.ops.attbev.cbam_apply(x.contiguous(), cs, ss)
+
+
+def _apply(source: Tensor, channel_scale: Tensor, spatial_scale: Tensor, out: Tensor) -> None:
+    """out = source * channel_scale * spatial_scale, flat over [B, C, HW] (forward, and the x-gradient)."""
+    b, c, h, w = source.shape
+    _warp.launch(
+        K.CBAM_APPLY_FORWARD[_warp.wp_dtype(source.dtype)],
+        source.numel(),
+        [source.view(-1), channel_scale.view(-1), spatial_scale.view(-1), c, h * w],
+        [out.view(-1)],
+        source,
+    )
 
 
 @torch.library.custom_op("attbev::cbam_apply", mutates_args=())
 def _cbam_apply_op(x: Tensor, channel_scale: Tensor, spatial_scale: Tensor) -> Tensor:
-    b, c, h, w = x.shape
     out = torch.empty_like(x)
     with _warp.stream_scope(x):
-        _warp.launch(
-            K.CBAM_APPLY_FORWARD[_warp.wp_dtype(x.dtype)],
-            (b, c, h * w),
-            [x.view(b, c, h * w), channel_scale, spatial_scale.view(b, h * w)],
-            [out.view(b, c, h * w)],
-            x,
-        )
+        _apply(x, channel_scale, spatial_scale, out)
     return out
 
 
@@ -258,19 +300,26 @@ def _cbam_apply_backward_op(
     grad_y: Tensor, x: Tensor, channel_scale: Tensor, spatial_scale: Tensor
 ) -> Tuple[Tensor, Tensor, Tensor]:
     b, c, h, w = x.shape
-    hw, lanes = h * w, _lanes(h * w)
-    g = grad_y.contiguous().view(b, c, hw)
-    xv, ss = x.view(b, c, hw), spatial_scale.view(b, hw)
+    hw = h * w
+    g = grad_y.to(x.dtype).contiguous()
     grad_x = torch.empty_like(x)
-    grad_cs = x.new_empty((b, c))
-    grad_ss = x.new_empty((b, 1, h, w))
-    part = x.new_empty((b, c, lanes))
+    grad_cs = torch.zeros_like(channel_scale)
+    grad_ss = torch.zeros_like(spatial_scale)
+    if x.numel() == 0:
+        return grad_x, grad_cs, grad_ss
     wt = _warp.wp_dtype(x.dtype)
+    lanes = _lanes(b * c, hw)
+    groups, size = _groups(b, c, hw)
+    part = channel_scale.new_empty((b * c, lanes))
+    spatial_part = channel_scale.new_empty((b, groups, hw))
     with _warp.stream_scope(x):
-        _warp.launch(K.CBAM_APPLY_FORWARD[wt], (b, c, hw), [g, channel_scale, ss], [grad_x.view(b, c, hw)], x)
-        _warp.launch(K.APPLY_CHANNEL_GRAD_PARTIALS[wt], (b, c, lanes), [g, xv, ss, lanes], [part], x)
-        _warp.launch(K.SUM_LANES[wt], (b, c), [part], [grad_cs], x)
-        _warp.launch(K.APPLY_SPATIAL_GRAD[wt], (b, hw), [g, xv, channel_scale], [grad_ss.view(b, hw)], x)
+        _apply(g, channel_scale, spatial_scale, grad_x)
+        _warp.launch(K.APPLY_CHANNEL_GRAD_PARTIALS[wt], (b * c, lanes), [g.view(b * c, hw), x.view(b * c, hw),
+                     spatial_scale.view(b, hw), c, lanes], [part], x)
+        grad_cs = _sum_rows(part, x).view(b, c)
+        _warp.launch(K.APPLY_SPATIAL_GRAD_PARTIALS[wt], (b, groups, hw), [g.view(b, c, hw), x.view(b, c, hw),
+                     channel_scale, size], [spatial_part], x)
+        _warp.launch(K.SUM_GROUPS[wt], (b, hw), [spatial_part], [grad_ss.view(b, hw)], x)
     return grad_x, grad_cs, grad_ss
 
 

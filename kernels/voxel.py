@@ -270,6 +270,56 @@ def segment_bounds(
         bounds[1, v] = tid + 1
 
 
+@wp.func
+def keep_max(x: Any, i: int, best: Any, best_i: int):
+    """x (point i) replaces the running max when larger, or when it is the first NaN (NaN propagates)."""
+    if x > best or (x != x and best == best):
+        return x, i
+    return best, best_i
+
+
+# The segment loops load four points before using any: one voxel can hold ~1,000 points
+# (the ego car's roof), and one load per step leaves that thread latency-bound (H100 profile).
+# They are functions of their own: Warp 1.19 mis-generates while loops in the branches of a
+# kernel-level if (both branches' results reached the output).
+
+
+@wp.func
+def segment_max(features: wp.array2d[Any], order: wp.array[wp.int32], start: int, end: int, c: int):
+    """(max, point) of features[order[start:end], c]; the first among equal maxima, the first NaN."""
+    best_i = order[start]
+    best = features[best_i, c]
+    k = start + 1
+    while k + 3 < end:
+        i0, i1, i2, i3 = order[k], order[k + 1], order[k + 2], order[k + 3]
+        x0, x1, x2, x3 = features[i0, c], features[i1, c], features[i2, c], features[i3, c]
+        best, best_i = keep_max(x0, i0, best, best_i)
+        best, best_i = keep_max(x1, i1, best, best_i)
+        best, best_i = keep_max(x2, i2, best, best_i)
+        best, best_i = keep_max(x3, i3, best, best_i)
+        k += 4
+    while k < end:
+        i = order[k]
+        best, best_i = keep_max(features[i, c], i, best, best_i)
+        k += 1
+    return best, best_i
+
+
+@wp.func
+def segment_sum(features: wp.array2d[Any], order: wp.array[wp.int32], start: int, end: int, c: int):
+    """Sum of features[order[start:end], c] in order."""
+    acc = features.dtype(0.0)
+    k = start
+    while k + 3 < end:
+        i0, i1, i2, i3 = order[k], order[k + 1], order[k + 2], order[k + 3]
+        acc = acc + features[i0, c] + features[i1, c] + features[i2, c] + features[i3, c]
+        k += 4
+    while k < end:
+        acc += features[order[k], c]
+        k += 1
+    return acc
+
+
 @wp.kernel
 def segment_reduce(
     features: wp.array2d[Any],
@@ -290,22 +340,12 @@ def segment_reduce(
     start = bounds[0, v]
     end = bounds[1, v]
     if reduce == REDUCE_MAX:
-        if end == start:
-            return
-        best_i = order[start]
-        best = features[best_i, c]
-        for k in range(start + 1, end):
-            i = order[k]
-            x = features[i, c]
-            if x > best or (x != x and best == best):
-                best = x
-                best_i = i
-        out[v, c] = best
-        argmax[v, c] = best_i
+        if end > start:
+            best, best_i = segment_max(features, order, start, end, c)
+            out[v, c] = best
+            argmax[v, c] = best_i
     else:
-        acc = out.dtype(0.0)
-        for k in range(start, end):
-            acc += features[order[k], c]
+        acc = segment_sum(features, order, start, end, c)
         if reduce == REDUCE_MEAN and end > start:
             acc = acc / out.dtype(end - start)
         out[v, c] = acc

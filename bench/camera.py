@@ -39,7 +39,7 @@ def cases(device: torch.device) -> list[Case]:
     size = "6x118x32x88, C=80, 360^2"
     feats_cl = feats.detach().permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
     # Points per thread: the default against other chunk sizes (1024 > the largest cell: no chunking).
-    plans = {chunk: camera.bev_pool_plan(geometry, chunk=chunk) for chunk in (8, 16, 64, 1024)}
+    plans = {chunk: camera.bev_pool_plan(geometry, chunk=chunk) for chunk in (16, 32, 128, 1024)}
     sweep = [
         Case(f"bev_pool fwd chunk={chunk} (vs {camera.DEFAULT_CHUNK})", size,
              lambda p=p: camera.bev_pool(depth.detach(), feats.detach(), p),

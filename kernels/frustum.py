@@ -178,7 +178,6 @@ def store_chunk(acc: Any, dest: int, c: int, channels: int, inner: int, out: wp.
 def bev_pool_forward(
     depth: wp.array[Any],
     feats: wp.array[Any],
-    feat_inner: int,
     ranks_depth: wp.array[wp.int32],
     ranks_feat: wp.array[wp.int32],
     chunk_start: wp.array[wp.int32],
@@ -192,15 +191,27 @@ def bev_pool_forward(
 ):
     """Sum of depth * feats[pixel, c] over one chunk of a cell's points, one thread per (chunk, c).
 
-    Chunks bound the serial work per thread (a cell near the ego car holds ~900 points).
-    feats and out are flat [outer, channels, inner] buffers: inner = pixels of a camera
-    (channels-first feats) or 1 (channels-last); inner = X * Y for the (B, Z*C, X, Y) BEV.
+    feats is channels-last [pixels, C], so the threads of a warp (consecutive c) read one
+    coalesced row (2x faster than channels-first reads, measured on the H100). Four points
+    are loaded before any is used (a thread stalls at a load's first use). out is a flat
+    [outer, C, out_inner] buffer: out_inner = X * Y for the (B, Z*C, X, Y) BEV, 1 for cell-major.
     """
     j, c = wp.tid()
-    start = chunk_start[j]
+    k = chunk_start[j]
+    end = k + chunk_length[j]
     acc = out.dtype(0.0)
-    for k in range(start, start + chunk_length[j]):
-        acc += depth[ranks_depth[k]] * feats[split_offset(ranks_feat[k], feat_inner, channels) + c * feat_inner]
+    while k + 3 < end:
+        d0, d1, d2, d3 = ranks_depth[k], ranks_depth[k + 1], ranks_depth[k + 2], ranks_depth[k + 3]
+        f0, f1, f2, f3 = ranks_feat[k], ranks_feat[k + 1], ranks_feat[k + 2], ranks_feat[k + 3]
+        v0 = depth[d0] * feats[f0 * channels + c]
+        v1 = depth[d1] * feats[f1 * channels + c]
+        v2 = depth[d2] * feats[f2 * channels + c]
+        v3 = depth[d3] * feats[f3 * channels + c]
+        acc = acc + v0 + v1 + v2 + v3
+        k += 4
+    while k < end:
+        acc += depth[ranks_depth[k]] * feats[ranks_feat[k] * channels + c]
+        k += 1
     store_chunk(acc, chunk_dest[j], c, channels, out_inner, out, partial)
 
 
@@ -228,22 +239,28 @@ def sum_chunk_partials(
 def bev_pool_backward_depth(
     grad_out: wp.array[Any],
     feats: wp.array[Any],
-    feat_inner: int,
     ranks_depth: wp.array[wp.int32],
     ranks_feat: wp.array[wp.int32],
     ranks_bev: wp.array[wp.int32],
     channels: int,
-    out_inner: int,
     # outputs
     grad_depth: wp.array[Any],
 ):
-    """d depth of each kept point = sum_c grad_out[cell, c] * feats[pixel, c] (each depth entry has one point)."""
+    """d depth of each kept point = sum_c grad_out[cell, c] * feats[pixel, c] (cell-major grad_out, channels-last
+    feats; each depth entry has one point)."""
     k = wp.tid()
-    fo = split_offset(ranks_feat[k], feat_inner, channels)
-    oo = split_offset(ranks_bev[k], out_inner, channels)
+    fo = ranks_feat[k] * channels
+    go = ranks_bev[k] * channels
     acc = grad_depth.dtype(0.0)
-    for c in range(channels):
-        acc += grad_out[oo + c * out_inner] * feats[fo + c * feat_inner]
+    c = int(0)
+    while c + 3 < channels:
+        g0, g1, g2, g3 = grad_out[go + c], grad_out[go + c + 1], grad_out[go + c + 2], grad_out[go + c + 3]
+        f0, f1, f2, f3 = feats[fo + c], feats[fo + c + 1], feats[fo + c + 2], feats[fo + c + 3]
+        acc = acc + g0 * f0 + g1 * f1 + g2 * f2 + g3 * f3
+        c += 4
+    while c < channels:
+        acc += grad_out[go + c] * feats[fo + c]
+        c += 1
     grad_depth[ranks_depth[k]] = acc
 
 
@@ -253,27 +270,75 @@ def bev_pool_backward_feats(
     depth: wp.array[Any],
     pixel_ranks_depth: wp.array[wp.int32],
     pixel_ranks_bev: wp.array[wp.int32],
-    chunk_start: wp.array[wp.int32],
-    chunk_length: wp.array[wp.int32],
-    chunk_dest: wp.array[wp.int32],
-    feat_inner: int,
+    pixel_starts: wp.array[wp.int32],
+    pixel_lengths: wp.array[wp.int32],
     channels: int,
-    out_inner: int,
     # outputs
     grad_feats: wp.array[Any],
-    partial: wp.array2d[Any],
 ):
-    """d feats[pixel, c] = sum over the pixel's kept points of grad_out[cell, c] * depth, one thread per (chunk, c).
+    """d feats[q, c] = sum over pixel q's kept points of grad_out[cell, c] * depth, one thread per (pixel, c).
 
-    The pixel_* arrays list the kept points grouped by pixel (a stable sort of the plan by
-    pixel), so the sum order is fixed: no atomics, bit-identical gradients run to run.
+    The pixel_* arrays list the kept points grouped by pixel (at most D per pixel), so the
+    sum order is fixed: no atomics, bit-identical gradients run to run. grad_out is
+    cell-major [cells, C] and grad_feats channels-last [pixels, C]: coalesced.
     """
-    j, c = wp.tid()
-    start = chunk_start[j]
+    q, c = wp.tid()
+    t = pixel_starts[q]
+    end = t + pixel_lengths[q]
     acc = grad_feats.dtype(0.0)
-    for t in range(start, start + chunk_length[j]):
-        acc += grad_out[split_offset(pixel_ranks_bev[t], out_inner, channels) + c * out_inner] * depth[pixel_ranks_depth[t]]
-    store_chunk(acc, chunk_dest[j], c, channels, feat_inner, grad_feats, partial)
+    while t + 3 < end:
+        b0, b1, b2, b3 = pixel_ranks_bev[t], pixel_ranks_bev[t + 1], pixel_ranks_bev[t + 2], pixel_ranks_bev[t + 3]
+        d0, d1, d2, d3 = pixel_ranks_depth[t], pixel_ranks_depth[t + 1], pixel_ranks_depth[t + 2], pixel_ranks_depth[t + 3]
+        v0 = grad_out[b0 * channels + c] * depth[d0]
+        v1 = grad_out[b1 * channels + c] * depth[d1]
+        v2 = grad_out[b2 * channels + c] * depth[d2]
+        v3 = grad_out[b3 * channels + c] * depth[d3]
+        acc = acc + v0 + v1 + v2 + v3
+        t += 4
+    while t < end:
+        acc += grad_out[pixel_ranks_bev[t] * channels + c] * depth[pixel_ranks_depth[t]]
+        t += 1
+    grad_feats[q * channels + c] = acc
+
+
+@wp.kernel
+def count_pixel_points(
+    kept: wp.array[wp.int32],
+    depth_bins: int,
+    pixels: int,
+    # outputs
+    counts: wp.array[wp.int32],
+):
+    """Kept frustum points of each (camera, pixel) q, over its depth bins."""
+    q = wp.tid()
+    base = (q / pixels) * depth_bins * pixels + q % pixels
+    n = int(0)
+    for d in range(depth_bins):
+        n += kept[base + d * pixels]
+    counts[q] = n
+
+
+@wp.kernel
+def group_by_pixel(
+    kept: wp.array[wp.int32],
+    cell: wp.array[wp.int32],
+    starts: wp.array[wp.int32],
+    depth_bins: int,
+    pixels: int,
+    # outputs
+    pixel_ranks_depth: wp.array[wp.int32],
+    pixel_ranks_bev: wp.array[wp.int32],
+):
+    """Pixel q's kept points, in depth order, at [starts[q], starts[q] + count): no sort needed."""
+    q = wp.tid()
+    base = (q / pixels) * depth_bins * pixels + q % pixels
+    t = starts[q]
+    for d in range(depth_bins):
+        i = base + d * pixels
+        if kept[i] == 1:
+            pixel_ranks_depth[t] = i
+            pixel_ranks_bev[t] = cell[i]
+            t += 1
 
 
 @wp.kernel
@@ -339,8 +404,7 @@ BEV_POOL_BACKWARD_DEPTH = {
 }
 BEV_POOL_BACKWARD_FEATS = {
     t: wp.overload(
-        bev_pool_backward_feats,
-        {"grad_out": wp.array[t], "depth": wp.array[t], "grad_feats": wp.array[t], "partial": wp.array2d[t]},
+        bev_pool_backward_feats, {"grad_out": wp.array[t], "depth": wp.array[t], "grad_feats": wp.array[t]}
     )
     for t in FLOAT_TYPES
 }

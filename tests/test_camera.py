@@ -79,7 +79,7 @@ def test_bev_pool_matches_lifted_reference(device, b, n, chunk, exact):
     geometry = camera.frustum_geometry_reference(*rig, **SMALL).to(device)
     plan = camera.bev_pool_plan(geometry, **BOUNDS, exact_bevfusion=exact, chunk=chunk)
     if chunk == 2:  # cells of several chunks (summed through slots) and of one
-        assert plan.pool.slots > 0 and (plan.pool.chunk_dest >= 0).any() and plan.unpool.slots > 0
+        assert plan.pool.slots > 0 and (plan.pool.chunk_dest >= 0).any()
     depth, feats = pool_inputs(geometry, device=device)
     got = camera.bev_pool(depth, feats, plan)
     want = camera.bev_pool_reference(depth, feats, geometry, **BOUNDS, exact_bevfusion=exact)
@@ -116,7 +116,7 @@ def test_bev_pool_gradcheck(device):
     geometry = camera.frustum_geometry_reference(*rig, image_size=(32, 64), feature_size=(3, 5), dbound=(1.0, 25.0, 4.0))
     bounds = dict(xbound=(-20.0, 20.0, 8.0), ybound=(-20.0, 20.0, 8.0), zbound=(-10.0, 10.0, 20.0))
     plan = camera.bev_pool_plan(geometry.to(device), **bounds, chunk=2)
-    assert plan.pool.slots > 0 and plan.unpool.slots > 0
+    assert plan.pool.slots > 0
     depth, feats = pool_inputs(geometry, c=3, device=device)
     depth.requires_grad_(True)
     feats.requires_grad_(True)
@@ -177,9 +177,9 @@ def test_plan_moves_between_devices(device):
     geometry = camera.frustum_geometry_reference(*random_rig(1, 1), **SMALL)
     plan = camera.bev_pool_plan(geometry, **BOUNDS)
     moved = plan.to(device)
-    tensors = lambda p: [*p[:8], *p.pool[:6], *p.unpool[:6]]  # noqa: E731
+    tensors = lambda p: [*p[:10], *p.pool[:6]]  # noqa: E731
     assert moved.device.type == device.type and all(torch.equal(a.cpu(), b) for a, b in zip(tensors(moved), tensors(plan)))
-    assert (moved.pool.slots, moved.unpool.slots) == (plan.pool.slots, plan.unpool.slots)
+    assert moved.pool.slots == plan.pool.slots
     assert moved.bev_shape == plan.bev_shape == (1, 1, 40, 40)
 
 
@@ -264,16 +264,16 @@ def test_opcheck(device):
     depth, feats = pool_inputs(geometry, dtype=torch.float32, device=device)
     depth.requires_grad_(True)
     feats.requires_grad_(True)
-    unpool = (*plan[6:8], list(plan.unpool[:6]), plan.unpool.slots)
+    feats_cl = camera._channels_last(feats.detach()).requires_grad_(True)
     torch.library.opcheck(
         torch.ops.attbev.bev_pool,
-        (depth, feats, 8 * 22, *plan[:2], list(plan.pool[:6]), plan.pool.slots, plan.ranks_bev, *unpool,
+        (depth, feats_cl, *plan[:2], list(plan.pool[:6]), plan.pool.slots, plan.ranks_bev, list(plan.pixel_groups),
          list(plan.bev_shape), 40 * 40),
     )
     out = camera.bev_pool(depth, feats, plan)
     torch.library.opcheck(
         torch.ops.attbev.bev_pool_backward,
-        (torch.randn_like(out), depth.detach(), feats.detach(), 8 * 22, *plan[:3], *unpool, 40 * 40),
+        (torch.randn_like(out), depth.detach(), feats_cl.detach(), *plan[:3], list(plan.pixel_groups), 40 * 40),
     )
     xyz = torch.randn(200, 3, device=device) * 10
     sample = torch.zeros(200, dtype=torch.int32, device=device)

@@ -217,7 +217,7 @@ def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int) -> Sche
     )
 
 
-DEFAULT_CHUNK = 32  # points per thread; see bench/RESULTS.md for the sweep that chose it
+DEFAULT_CHUNK = 64  # points per thread: the H100 sweep in bench/RESULTS.md (8..1024) found 64 as fast as unchunked
 
 
 class BEVPoolPlan(NamedTuple):
@@ -229,10 +229,10 @@ class BEVPoolPlan(NamedTuple):
     * ranks_feat int32 [K]: flat pixel index ``(b * N + n) * fH * fW + h * fW + w``.
     * ranks_bev int32 [K]: flat cell ``((b * Z + z) * X + x) * Y + y``.
     * interval_starts / interval_lengths / interval_cells int32 [I]: one run per non-empty cell.
-    * pixel_ranks_depth / pixel_ranks_bev int32 [K]: the same points grouped by pixel (stable:
-      cell order within a pixel), for the feature gradient.
-    * pool: :class:`Schedule` of the cell intervals (forward); unpool: of the pixel runs
-      (feature gradient, destinations = pixels).
+    * pixel_ranks_depth / pixel_ranks_bev int32 [K]: the same points grouped by pixel (in depth
+      order within a pixel), for the feature gradient; pixel_starts / pixel_lengths int32
+      [B*N*fH*fW]: each pixel's run there (length 0: no point of the pixel reaches the grid).
+    * pool: :class:`Schedule` of the cell intervals (the forward's threads).
     * depth_shape (B, N, D, fH, fW) and bev_shape (B, Z, X, Y): plain int tuples (known without a sync).
     """
 
@@ -244,17 +244,23 @@ class BEVPoolPlan(NamedTuple):
     interval_cells: Tensor
     pixel_ranks_depth: Tensor
     pixel_ranks_bev: Tensor
+    pixel_starts: Tensor
+    pixel_lengths: Tensor
     pool: Schedule
-    unpool: Schedule
     depth_shape: tuple[int, int, int, int, int]
     bev_shape: tuple[int, int, int, int]
 
     def to(self, device) -> "BEVPoolPlan":
-        return BEVPoolPlan(*(t.to(device) for t in self[:10]), self.depth_shape, self.bev_shape)
+        return BEVPoolPlan(*(t.to(device) for t in self[:10]), self.pool.to(device), self.depth_shape, self.bev_shape)
 
     @property
     def device(self) -> torch.device:
         return self.ranks_depth.device
+
+    @property
+    def pixel_groups(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths): what the feature gradient walks."""
+        return self.pixel_ranks_depth, self.pixel_ranks_bev, self.pixel_starts, self.pixel_lengths
 
 
 def bev_pool_plan(
@@ -284,14 +290,11 @@ def bev_pool_plan(
     if geometry.shape[-1] != 3:
         raise ValueError(f"geometry must be [B, N, D, fH, fW, 3], got {tuple(geometry.shape)}")
     lo, size, counts = _bev_grid(xbound, ybound, zbound)
-    ranks_depth, ranks_feat, ranks_bev, starts, lengths, cells = torch.ops.attbev.bev_pool_plan(
-        geometry.float().contiguous(), lo, size, counts, exact_bevfusion
-    )
-    b, n, _, fh, fw = geometry.shape[:5]
-    pixel_ranks_depth, pixel_ranks_bev, unpool = _group_by_pixel(ranks_depth, ranks_feat, ranks_bev, b * n * fh * fw, chunk)
+    tensors = torch.ops.attbev.bev_pool_plan(geometry.float().contiguous(), lo, size, counts, exact_bevfusion)
+    starts, lengths, cells = tensors[3:6]
+    b = geometry.shape[0]
     return BEVPoolPlan(
-        ranks_depth, ranks_feat, ranks_bev, starts, lengths, cells, pixel_ranks_depth, pixel_ranks_bev,
-        schedule(starts, lengths, cells, chunk), unpool, tuple(geometry.shape[:5]), (b, counts[2], counts[0], counts[1]),
+        *tensors, schedule(starts, lengths, cells, chunk), tuple(geometry.shape[:5]), (b, counts[2], counts[0], counts[1])
     )
 
 
@@ -333,23 +336,19 @@ def _sorted_by(keys: Tensor, end_bit: int) -> tuple[Tensor, Tensor]:
     return sort_keys, order[:k]
 
 
-def _group_by_pixel(
-    ranks_depth: Tensor, ranks_feat: Tensor, ranks_bev: Tensor, pixels: int, chunk: int
-) -> tuple[Tensor, Tensor, Schedule]:
-    """The points regrouped by pixel (stable) for the feature gradient: (ranks_depth, ranks_bev, schedule)."""
-    k = ranks_feat.shape[0]
-    keys, order = _sorted_by(ranks_feat, (pixels - 1).bit_length())
-    with _warp.stream_scope(ranks_feat):
-        starts, lengths, pixel = _runs(keys, k, ranks_feat)
-    idx = order.long()
-    return ranks_depth[idx].contiguous(), ranks_bev[idx].contiguous(), schedule(starts, lengths, pixel, chunk)
+def pixel_groups(ranks_depth: Tensor, ranks_feat: Tensor, ranks_bev: Tensor, pixels: int) -> tuple[Tensor, ...]:
+    """The points of any bev_pool ranks regrouped by pixel (stable), as :attr:`BEVPoolPlan.pixel_groups`."""
+    order = torch.sort(ranks_feat, stable=True).indices
+    lengths = torch.bincount(ranks_feat.long(), minlength=pixels)[:pixels].to(torch.int32)
+    starts = (torch.cumsum(lengths, 0, dtype=torch.int32) - lengths).contiguous()
+    return ranks_depth[order].contiguous(), ranks_bev[order].contiguous(), starts, lengths.contiguous()
 
 
 @torch.library.custom_op("attbev::bev_pool_plan", mutates_args=())
 def _bev_pool_plan_op(
     geometry: Tensor, lo: List[float], size: List[float], counts: List[int], exact_bevfusion: bool
-) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """(ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, interval_cells)."""
+) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The ten tensors of :class:`BEVPoolPlan`, in its order."""
     b, n, d, fh, fw, _ = geometry.shape
     dev, total, pixels = geometry.device, geometry[..., 0].numel(), fh * fw
     gx, gy, gz = counts
@@ -377,27 +376,36 @@ def _bev_pool_plan_op(
         _warp.launch(K.gather_by_order, k, [order, depth_idx], [ranks_depth], geometry)
         _warp.launch(K.gather_by_order, k, [order, feat_idx], [ranks_feat], geometry)
         interval_starts, interval_lengths, interval_cells = _runs(sorted_cells, k, geometry)
-    return ranks_depth, ranks_feat, sorted_cells[:k].clone(), interval_starts, interval_lengths, interval_cells
+        # Group by pixel straight from the frustum order (a pixel's points are its depth bins).
+        pixel_lengths = torch.empty(b * n * pixels, **i32)
+        pixel_starts = torch.empty(b * n * pixels, **i32)
+        pixel_ranks_depth = torch.empty(k, **i32)
+        pixel_ranks_bev = torch.empty(k, **i32)
+        _warp.launch(K.count_pixel_points, b * n * pixels, [kept, d, pixels], [pixel_lengths], geometry)
+        _warp.scan(pixel_lengths, pixel_starts, inclusive=False)
+        _warp.launch(K.group_by_pixel, b * n * pixels, [kept, cell, pixel_starts, d, pixels],
+                     [pixel_ranks_depth, pixel_ranks_bev], geometry)
+    return (ranks_depth, ranks_feat, sorted_cells[:k].clone(), interval_starts, interval_lengths, interval_cells,
+            pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths)
 
 
 @_bev_pool_plan_op.register_fake
 def _(geometry, lo, size, counts, exact_bevfusion):
     ctx = torch.library.get_ctx()
     k, i = ctx.new_dynamic_size(), ctx.new_dynamic_size()
+    pixels = geometry.shape[0] * geometry.shape[1] * geometry.shape[3] * geometry.shape[4]
     e = lambda m: geometry.new_empty((m,), dtype=torch.int32)  # noqa: E731
-    return e(k), e(k), e(k), e(i), e(i), e(i)
+    return e(k), e(k), e(k), e(i), e(i), e(i), e(k), e(k), e(pixels), e(pixels)
 
 
 # --- bev_pool -----------------------------------------------------------------------------
 
 
-def _feat_layout(feats: Tensor) -> tuple[Tensor, int]:
-    """(feats, inner): inner = fH*fW for channels-first storage, 1 for channels-last; else a contiguous copy."""
-    if feats.is_contiguous():
-        return feats, feats.shape[3] * feats.shape[4]
+def _channels_last(feats: Tensor) -> Tensor:
+    """feats [B, N, C, fH, fW] with channels-last storage ([B, N, fH, fW, C] in memory): read in place if it is."""
     if feats.permute(0, 1, 3, 4, 2).is_contiguous():
-        return feats, 1
-    return feats.contiguous(), feats.shape[3] * feats.shape[4]
+        return feats
+    return feats.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
 
 
 def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
@@ -405,8 +413,8 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
 
     Args:
         depth: [B, N, D, fH, fW] depth distribution per pixel (BEVFusion: softmax over D).
-        feats: [B, N, C, fH, fW] context features, channels-first as a conv writes them; a
-            tensor of that shape with channels-last storage is read in place.
+        feats: [B, N, C, fH, fW] context features. The kernels read them channels-last: a
+            tensor with that storage is read in place, any other is transposed first (one copy).
         plan: :func:`bev_pool_plan` of the rig, on the same device.
 
     Returns:
@@ -427,20 +435,18 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
     if feats.shape[:2] != depth.shape[:2] or feats.shape[3:] != depth.shape[3:]:
         raise ValueError(f"feats must be [B, N, C, fH, fW] = {[b, n, 'C', fh, fw]}, got {list(feats.shape)}")
     _, gz, gx, gy = plan.bev_shape
-    return _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.ranks_bev, plan.pixel_ranks_depth,
-                 plan.pixel_ranks_bev, plan.unpool, list(plan.bev_shape), gx * gy)
+    return _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.ranks_bev, plan.pixel_groups,
+                 list(plan.bev_shape), gx * gy)
 
 
 def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: Schedule, ranks_bev: Tensor,
-          pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, unpool: Schedule, bev_shape: List[int],
-          out_inner: int) -> Tensor:
+          pixel_groups: Sequence[Tensor], bev_shape: List[int], out_inner: int) -> Tensor:
     """The bev_pool op in depth/feats' promoted dtype (half types pooled in float32); checks done by the callers."""
     dtype = torch.promote_types(depth.dtype, feats.dtype)
     compute = dtype if dtype in _NATIVE else torch.float32
-    x, inner = _feat_layout(feats.to(compute))
     out = torch.ops.attbev.bev_pool(
-        depth.to(compute).contiguous(), x, inner, ranks_depth, ranks_feat, list(pool[:6]), pool.slots, ranks_bev,
-        pixel_ranks_depth, pixel_ranks_bev, list(unpool[:6]), unpool.slots, bev_shape, out_inner,
+        depth.to(compute).contiguous(), _channels_last(feats.to(compute)), ranks_depth, ranks_feat, list(pool[:6]),
+        pool.slots, ranks_bev, list(pixel_groups), bev_shape, out_inner,
     )
     return out.to(dtype)
 
@@ -450,98 +456,85 @@ def _bev_out_shape(feats: Tensor, bev_shape: List[int]) -> tuple[int, int, int, 
     return b, gz * feats.shape[2], gx, gy
 
 
-def _run_schedule(kernel, finish, dims_inputs, sched: List[Tensor], slots: int, channels: int, inner: int,
-                  out: Tensor, like: Tensor) -> None:
-    """Launch a chunk kernel (its inputs, then the schedule's chunks) and sum the slots of the longer runs into out."""
-    chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest = sched
-    partial = out.new_empty((slots, channels))
-    inputs, scalars = dims_inputs
-    _warp.launch(kernel, (chunk_start.shape[0], channels), [*inputs, chunk_start, chunk_length, chunk_dest, *scalars],
-                 [_flat(out), partial], like)
-    _warp.launch(finish, (run_slot.shape[0], channels), [partial, run_slot, run_slots, run_dest, channels, inner],
-                 [_flat(out)], like)
+def _flat(t: Tensor) -> Tensor:
+    """A 1-D view of t's storage in memory order (t is dense in some dimension order)."""
+    return t.as_strided((t.numel(),), (1,))
 
 
 @torch.library.custom_op("attbev::bev_pool", mutates_args=())
 def _bev_pool_op(
-    depth: Tensor, feats: Tensor, feat_inner: int, ranks_depth: Tensor, ranks_feat: Tensor, pool: List[Tensor],
-    pool_slots: int, ranks_bev: Tensor, pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, unpool: List[Tensor],
-    unpool_slots: int, bev_shape: List[int], out_inner: int,
+    depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: List[Tensor], pool_slots: int,
+    ranks_bev: Tensor, pixel_groups: List[Tensor], bev_shape: List[int], out_inner: int,
 ) -> Tensor:
-    """out: [B, Z*C, X, Y] buffer; out_inner = X*Y writes that layout, 1 writes [B, Z, X, Y, C] into it.
-
-    ranks_bev, pixel_* and unpool are the backward's (inputs here so autograd saves them)."""
+    """feats: channels-last storage. out: [B, Z*C, X, Y] buffer; out_inner = X*Y writes that layout, 1 writes
+    cell-major [B, Z, X, Y, C] into it. ranks_bev and pixel_groups are the backward's (inputs so autograd saves them)."""
     c = feats.shape[2]
     out = depth.new_zeros(_bev_out_shape(feats, bev_shape))  # cells no point reaches stay 0
+    chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest = pool
+    partial = depth.new_empty((pool_slots, c))
     wt = _warp.wp_dtype(depth.dtype)
     with _warp.stream_scope(depth):
-        _run_schedule(
-            K.BEV_POOL_FORWARD[wt], K.SUM_CHUNK_PARTIALS[wt],
-            ([_flat(depth), _flat(feats), feat_inner, ranks_depth, ranks_feat], [c, out_inner]),
-            pool, pool_slots, c, out_inner, out, depth,
+        _warp.launch(
+            K.BEV_POOL_FORWARD[wt], (chunk_start.shape[0], c),
+            [_flat(depth), _flat(feats), ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest, c, out_inner],
+            [out.view(-1), partial], depth,
         )
+        _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
+                     [partial, run_slot, run_slots, run_dest, c, out_inner], [out.view(-1)], depth)
     return out
 
 
-def _flat(t: Tensor) -> Tensor:
-    """A 1-D view of t's storage in memory order (t is contiguous or channels-last contiguous)."""
-    return t.as_strided((t.numel(),), (1,))
-
-
 @_bev_pool_op.register_fake
-def _(depth, feats, feat_inner, ranks_depth, ranks_feat, pool, pool_slots, ranks_bev, pixel_ranks_depth,
-      pixel_ranks_bev, unpool, unpool_slots, bev_shape, out_inner):
+def _(depth, feats, ranks_depth, ranks_feat, pool, pool_slots, ranks_bev, pixel_groups, bev_shape, out_inner):
     return depth.new_empty(_bev_out_shape(feats, bev_shape))
 
 
 @torch.library.custom_op("attbev::bev_pool_backward", mutates_args=())
 def _bev_pool_backward_op(
-    grad_out: Tensor, depth: Tensor, feats: Tensor, feat_inner: int, ranks_depth: Tensor, ranks_feat: Tensor,
-    ranks_bev: Tensor, pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, unpool: List[Tensor], unpool_slots: int,
-    out_inner: int,
+    grad_out: Tensor, depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, ranks_bev: Tensor,
+    pixel_groups: List[Tensor], out_inner: int,
 ) -> Tuple[Tensor, Tensor]:
+    """(grad_depth like depth, grad_feats with feats' channels-last storage)."""
     c = feats.shape[2]
+    if out_inner != 1:  # [B, Z*C, X, Y] -> cell-major [B, Z, X, Y, C]: the kernels' reads coalesce
+        b, _, gx, gy = grad_out.shape
+        grad_out = grad_out.reshape(b, -1, c, gx, gy).permute(0, 1, 3, 4, 2)
     grad_out = grad_out.contiguous()
     grad_depth = torch.zeros_like(depth)  # frustum points outside the grid get no gradient
-    grad_feats = torch.zeros_like(feats)  # same memory layout as feats, so feat_inner still applies
+    grad_feats = torch.empty_like(feats)  # same (channels-last) storage as feats; every pixel is written
+    pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths = pixel_groups
     wt = _warp.wp_dtype(depth.dtype)
     with _warp.stream_scope(depth):
         _warp.launch(
-            K.BEV_POOL_BACKWARD_DEPTH[wt],
-            ranks_depth.shape[0],
-            [_flat(grad_out), _flat(feats), feat_inner, ranks_depth, ranks_feat, ranks_bev, c, out_inner],
-            [_flat(grad_depth)],
-            depth,
+            K.BEV_POOL_BACKWARD_DEPTH[wt], ranks_depth.shape[0],
+            [_flat(grad_out), _flat(feats), ranks_depth, ranks_feat, ranks_bev, c], [_flat(grad_depth)], depth,
         )
-        _run_schedule(
-            K.BEV_POOL_BACKWARD_FEATS[wt], K.SUM_CHUNK_PARTIALS[wt],
-            ([_flat(grad_out), _flat(depth), pixel_ranks_depth, pixel_ranks_bev], [feat_inner, c, out_inner]),
-            unpool, unpool_slots, c, feat_inner, grad_feats, depth,
+        _warp.launch(
+            K.BEV_POOL_BACKWARD_FEATS[wt], (pixel_starts.shape[0], c),
+            [_flat(grad_out), _flat(depth), pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths, c],
+            [_flat(grad_feats)], depth,
         )
     return grad_depth, grad_feats
 
 
 @_bev_pool_backward_op.register_fake
-def _(grad_out, depth, feats, feat_inner, ranks_depth, ranks_feat, ranks_bev, pixel_ranks_depth, pixel_ranks_bev,
-      unpool, unpool_slots, out_inner):
+def _(grad_out, depth, feats, ranks_depth, ranks_feat, ranks_bev, pixel_groups, out_inner):
     return torch.empty_like(depth), torch.empty_like(feats)
 
 
 def _bev_pool_setup(ctx, inputs, output):
-    (depth, feats, feat_inner, ranks_depth, ranks_feat, _pool, _pool_slots, ranks_bev, pixel_ranks_depth,
-     pixel_ranks_bev, unpool, unpool_slots, _bev_shape, out_inner) = inputs
-    ctx.save_for_backward(depth, feats, ranks_depth, ranks_feat, ranks_bev, pixel_ranks_depth, pixel_ranks_bev, *unpool)
-    ctx.feat_inner, ctx.out_inner, ctx.unpool_slots = feat_inner, out_inner, unpool_slots
+    depth, feats, ranks_depth, ranks_feat, _pool, _slots, ranks_bev, pixel_groups, _bev_shape, out_inner = inputs
+    ctx.save_for_backward(depth, feats, ranks_depth, ranks_feat, ranks_bev, *pixel_groups)
+    ctx.out_inner = out_inner
 
 
 def _bev_pool_backward(ctx, grad_out):
-    depth, feats, ranks_depth, ranks_feat, ranks_bev, pixel_ranks_depth, pixel_ranks_bev, *unpool = ctx.saved_tensors
+    depth, feats, ranks_depth, ranks_feat, ranks_bev, *pixel_groups = ctx.saved_tensors
     grad_depth, grad_feats = torch.ops.attbev.bev_pool_backward(
-        grad_out, depth, feats, ctx.feat_inner, ranks_depth, ranks_feat, ranks_bev, pixel_ranks_depth,
-        pixel_ranks_bev, unpool, ctx.unpool_slots, ctx.out_inner,
+        grad_out, depth, feats, ranks_depth, ranks_feat, ranks_bev, pixel_groups, ctx.out_inner
     )
-    none6 = [None] * 6  # the schedules are lists of tensors: their gradients are lists too
-    return grad_depth, grad_feats, None, None, None, none6, None, None, None, None, none6, None, None, None
+    # The schedule and pixel groups are lists of tensors: their gradients are lists too.
+    return grad_depth, grad_feats, None, None, [None] * 6, None, None, [None] * 4, None, None
 
 
 _bev_pool_op.register_autograd(_bev_pool_backward, setup_context=_bev_pool_setup)

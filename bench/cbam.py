@@ -8,6 +8,24 @@ from attbev_warp.bench.harness import Case
 from attbev_warp.nn import CBAM, cbam_reference
 
 
+def _graphed(fn, x):
+    """fn(x) captured in a CUDA graph (replay: no host launch gaps), or None where capture fails."""
+    try:
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(3):  # warm-up outside the capture: Warp modules load, torch caches fill
+                fn(x)
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            fn(x)
+        return graph.replay
+    except RuntimeError as err:  # reported, not hidden: the row is left out
+        print(f"cbam bench: CUDA graph capture failed: {err}")
+        return None
+
+
 def cases(device: torch.device) -> list[Case]:
     module = CBAM(256).to(device).eval()
     gen = torch.Generator(device=device).manual_seed(0)
@@ -29,6 +47,11 @@ def cases(device: torch.device) -> list[Case]:
         Case("cbam fwd+bwd fp32", size, fwd_bwd(module), fwd_bwd(eager)),
         Case("cbam fwd+bwd fp32 (vs compiled)", size, fwd_bwd(module), fwd_bwd(compiled)),
     ]
+    if device.type == "cuda":
+        with torch.no_grad():
+            ours, ref = _graphed(module, x), _graphed(eager, x)
+        if ours is not None and ref is not None:
+            out.append(Case("cbam fwd fp32 CUDA graph (vs eager graph)", size, ours, ref))
     for dtype in (torch.float16, torch.bfloat16):
         half, xh = CBAM(256).to(device, dtype).eval(), x.to(dtype)
         out.append(Case(f"cbam fwd {str(dtype)[6:]}", size, lambda m=half, t=xh: m(t), lambda m=half, t=xh: cbam_reference(m, t)))

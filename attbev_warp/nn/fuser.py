@@ -57,7 +57,9 @@ class CBAM(nn.Module):
 
     def channel_scale(self, x: Tensor) -> Tensor:
         pooled = ops.channel_pool(x)
-        return torch.sigmoid(sum(self.mlp(getattr(pooled, p)) for p in self.pool))
+        # The pools go through the shared MLP as one batch (one launch per layer, not one per pool).
+        logits = self.mlp(torch.cat([getattr(pooled, p) for p in self.pool]))
+        return torch.sigmoid(logits.view(len(self.pool), x.shape[0], -1).sum(0))
 
     def forward(self, x: Tensor) -> Tensor:
         if x.dim() != 4 or x.shape[1] != self.channels:

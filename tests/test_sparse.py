@@ -101,9 +101,12 @@ def test_sparse_encoder_keys_and_layout(device):
             assert torch.equal(bev[:, c * 2 + z], dense[:, c, :, :, z])  # channel c * 2 + z, rows x, columns y
 
 
-def test_sparse_conv_op_gradcheck_determinism_and_opcheck(device):
+@pytest.mark.parametrize("block_bytes", [sparse_ops.BLOCK_BYTES, 1000])  # one block; blocks of 2 rows
+def test_sparse_conv_op_gradcheck_determinism_and_opcheck(device, block_bytes, monkeypatch):
+    monkeypatch.setattr(sparse_ops, "BLOCK_BYTES", block_bytes)
     x = random_sparse(device, shape=(5, 4, 3), c=2, density=0.4, seed=5)
     kmap = sparse_ops.kernel_map(x.indices, x.spatial_shape, x.indices, 3, 1, 1)
+    assert len(sparse_ops._blocks(x.features, kmap)) == (1 if block_bytes > 10**6 else -(-kmap.shape[1] // 2))
     feats = x.features.clone().requires_grad_(True)
     weight = torch.randn((3, 27, 2), dtype=torch.float64, device=device, requires_grad=True)
     assert torch.autograd.gradcheck(lambda f, w: sparse_ops.sparse_conv(f, w, kmap), (feats, weight))

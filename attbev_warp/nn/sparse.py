@@ -1,9 +1,9 @@
 """Sparse 3D convolution (spconv-like API) on Warp kernel maps and torch GEMMs.
 
-Convolution is output-stationary (``attbev_warp.ops.sparse.sparse_conv``): for each kernel
-offset k, in a fixed order, the output rows gather their input row through the kernel map and
-add ``gathered @ W_k``; the backward does the same through the transposed map. No scatter-add
-anywhere, so outputs and gradients are bit-identical run to run.
+Convolution is output-stationary (``attbev_warp.ops.sparse.sparse_conv``): each output row
+gathers its K input rows through the kernel map (zeros where none is active) and one GEMM
+with the [K * Cin, Cout] weight sums them; the backward does the same through the transposed
+map. No scatter-add anywhere, so outputs and gradients are bit-identical run to run.
 """
 
 from __future__ import annotations

@@ -120,8 +120,10 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor) -> Tensor:
         features: [M_in, Cin] float; weight: [Cout, K, Cin]; kmap: int32 [K, M_out] (-1: no input).
 
     Returns:
-        [M_out, Cout]. Differentiable in features and weight; forward and backward are gathers and
-        GEMMs in a fixed offset order, with no scatter-add, so results are bit-identical run to run.
+        [M_out, Cout]. Differentiable in features and weight. Forward and backward gather the K
+        inputs of each output row into one [rows, K * Cin] block (at most BLOCK_BYTES) and multiply
+        it by the weight in one GEMM: no scatter-add and fixed shapes, so results are bit-identical
+        run to run; two launches per block instead of ~5 per offset.
     """
     _checks.tensor("features", features, ndim=2, dtypes=_checks.FLOAT_DTYPES)
     _checks.tensor("weight", weight, ndim=3, dtypes=_checks.FLOAT_DTYPES, device=features.device)
@@ -134,22 +136,39 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor) -> Tensor:
     return torch.ops.attbev.sparse_conv(features, weight.to(features.dtype), kmap)
 
 
-def _gather_rows(x: Tensor, index: Tensor) -> Tensor:
-    """x[index] with -1 reading a zero row."""
-    padded = torch.cat([x, x.new_zeros((1, x.shape[1]))])
-    return padded[torch.where(index < 0, x.shape[0], index).long()]
+BLOCK_BYTES = 64 << 20  # gathered input columns per GEMM block (memory bound of one convolution)
 
 
-def _conv_through(x: Tensor, weight_k, index: Tensor, rows: int, cols: int) -> Tensor:
-    out = x.new_zeros((rows, cols))
-    for k in range(index.shape[0]):  # fixed offset order: a deterministic sum
-        out = out + _gather_rows(x, index[k]) @ weight_k(k)
-    return out
+def _columns(x: Tensor, index: Tensor, start: int, stop: int) -> Tensor:
+    """The gathered inputs of output rows [start, stop): [rows, K * C] with row j = (x[index[0, j]], ...,
+    x[index[K-1, j]]) and a zero row where index is -1 (x is zero-padded: x[-1] of the padded copy)."""
+    rows = index[:, start:stop].T.reshape(-1).long()
+    return x.index_select(0, torch.where(rows < 0, x.shape[0] - 1, rows)).view(stop - start, -1)
+
+
+def _blocks(x: Tensor, index: Tensor) -> list[tuple[int, int]]:
+    """Row blocks [start, stop) of index's columns whose gathered columns of x fit BLOCK_BYTES."""
+    k, rows = index.shape
+    step = max(1, BLOCK_BYTES // max(k * x.shape[1] * x.element_size(), 1))
+    return [(i, min(i + step, rows)) for i in range(0, rows, step)]
+
+
+def _padded(x: Tensor) -> Tensor:
+    return torch.cat([x, x.new_zeros((1, x.shape[1]))])
+
+
+def _conv_through(x: Tensor, weight: Tensor, index: Tensor) -> Tensor:
+    """out[j] = [x[index[0, j]], ..., x[index[K-1, j]]] @ weight: one gather and one GEMM per block of
+    output rows (weight [K * C, Cout]); -1 reads zeros. Fixed block and GEMM shapes: deterministic."""
+    padded = _padded(x)
+    out = [_columns(padded, index, i, j) @ weight for i, j in _blocks(x, index)]
+    return torch.cat(out) if out else x.new_zeros((0, weight.shape[1]))
 
 
 @torch.library.custom_op("attbev::sparse_conv", mutates_args=())
 def _sparse_conv_op(features: Tensor, weight: Tensor, kmap: Tensor) -> Tensor:
-    return _conv_through(features, lambda k: weight[:, k].T, kmap, kmap.shape[1], weight.shape[0])
+    cout = weight.shape[0]
+    return _conv_through(features, weight.reshape(cout, -1).T, kmap)
 
 
 @_sparse_conv_op.register_fake
@@ -173,10 +192,17 @@ def _sparse_conv_setup(ctx, inputs, output):
 
 def _sparse_conv_backward(ctx, grad_out):
     features, weight, kmap = ctx.saved_tensors
+    cout, k, cin = weight.shape
+    grad_out = grad_out.contiguous()
+    # d features: the transposed map gathers output gradients per input (no scatter-add).
     tmap = transpose_kernel_map(kmap, features.shape[0])
-    grad_features = _conv_through(grad_out, lambda k: weight[:, k], tmap, features.shape[0], features.shape[1])
-    grad_weight = torch.stack([grad_out.T @ _gather_rows(features, kmap[k]) for k in range(kmap.shape[0])], dim=1)
-    return grad_features, grad_weight, None
+    grad_features = _conv_through(grad_out, weight.permute(1, 0, 2).reshape(k * cout, cin), tmap)
+    # d weight = grad_out^T @ columns, summed over the same row blocks in order.
+    padded = _padded(features)
+    grad_weight = weight.new_zeros((cout, k * cin))
+    for i, j in _blocks(features, kmap):
+        grad_weight = grad_weight + grad_out[i:j].T @ _columns(padded, kmap, i, j)
+    return grad_features, grad_weight.view(cout, k, cin), None
 
 
 _sparse_conv_op.register_autograd(_sparse_conv_backward, setup_context=_sparse_conv_setup)

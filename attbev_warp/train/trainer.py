@@ -1,8 +1,14 @@
 """The trainer: AdamW, gradient clipping, warm-up + cosine schedule, AMP, atomic checkpoints, exact resume.
 
-Under ``torchrun`` (or any initialised ``torch.distributed`` process group) the model is wrapped in
-DistributedDataParallel: rank r trains on samples r, r + world, ... of each round, gradients are
-all-reduced, and only rank 0 logs and writes checkpoints.
+Samples come through a ``DataLoader`` (``workers`` processes, ``batch_size`` samples per process and
+step) over a ``DistributedSampler``: shuffled per epoch from ``seed`` and padded so every process
+gets the same number of batches. Under ``torchrun`` (or any initialised ``torch.distributed`` process
+group) the model is wrapped in DistributedDataParallel, each rank reads its share of every epoch,
+gradients are all-reduced, and only rank 0 logs and writes checkpoints.
+
+With ``augment=True`` a sample is ``dataset.get(index, rng)`` (training augmentations) with
+``rng = numpy.random.default_rng([seed, epoch, index])``: what a step sees depends on the step alone,
+not on the number of workers, so a resumed run continues exactly.
 """
 
 from __future__ import annotations
@@ -34,6 +40,10 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 10
     checkpoint_every: int = 100
+    batch_size: int = 1  # samples per process and step
+    workers: int = 0  # DataLoader worker processes
+    shuffle: bool = True
+    augment: bool = False  # dataset.get(index, rng): the training augmentations
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -70,8 +80,48 @@ def save_checkpoint(path: str | Path, state: dict) -> None:
     os.replace(tmp, path)
 
 
+class TrainSamples(torch.utils.data.Dataset):
+    """A dataset's items keyed by (index, epoch); with augment, ``dataset.get(index, rng)`` with an rng of
+    (seed, epoch, index) only (see module doc)."""
+
+    def __init__(self, dataset, seed: int, augment: bool):
+        if augment and not callable(getattr(dataset, "get", None)):
+            raise TypeError(f"augment=True needs a dataset with get(index, rng); {type(dataset).__name__} has none")
+        self.dataset, self.seed, self.augment = dataset, seed, augment
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: tuple[int, int]) -> dict:
+        index, epoch = key
+        if not self.augment:
+            return self.dataset[index]
+        return self.dataset.get(index, np.random.default_rng([self.seed, epoch, index]))
+
+
+def epoch_batches(samples: int, cfg: TrainConfig, epoch: int, rank: int = 0, world: int = 1) -> list[list[tuple[int, int]]]:
+    """This rank's batches of one epoch: lists of (index, epoch) keys, the last partial batch dropped."""
+    sampler = torch.utils.data.DistributedSampler(
+        range(samples), num_replicas=world, rank=rank, shuffle=cfg.shuffle, seed=cfg.seed, drop_last=False
+    )
+    sampler.set_epoch(epoch)
+    order = list(sampler)
+    return [[(i, epoch) for i in order[j : j + cfg.batch_size]] for j in range(0, len(order) - cfg.batch_size + 1, cfg.batch_size)]
+
+
+def to_device(batch: dict, device) -> dict:
+    """A collated batch (tensors and lists of tensors) on device; other values as they are."""
+    def move(v):
+        if isinstance(v, torch.Tensor):
+            return v.to(device, non_blocking=True)
+        if isinstance(v, list) and v and isinstance(v[0], torch.Tensor):
+            return [t.to(device, non_blocking=True) for t in v]
+        return v
+    return {k: move(v) for k, v in batch.items()}
+
+
 class Trainer:
-    """``Trainer(model, dataset, cfg).train(out_dir)``: steps over the dataset in order (one sample a step),
+    """``Trainer(model, dataset, cfg).train(out_dir)``: epochs of shuffled batches (see module doc),
     resumable from ``out_dir/last.pth`` with the model, optimizer, scheduler, step and RNG states."""
 
     def __init__(self, model: BEVFusion, dataset, cfg: TrainConfig, device="cpu"):
@@ -87,6 +137,11 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: lr_factor(s, cfg))
         self.scaler = torch.amp.GradScaler(enabled=cfg.amp == "fp16" and self.device.type == "cuda")
+        self.samples = TrainSamples(dataset, cfg.seed, cfg.augment)
+        self.steps_per_epoch = len(epoch_batches(len(dataset), cfg, 0, self.rank, self.world))
+        if self.steps_per_epoch == 0:
+            raise ValueError(f"the dataset's {len(dataset)} samples make no batch of {cfg.batch_size} for each of "
+                             f"{self.world} processes")
         self.step = 0
         random.seed(cfg.seed)
         np.random.seed(cfg.seed)
@@ -107,10 +162,27 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
         self.step = state["step"]
+        # The stored learning rate follows the saved run's schedule; continue on this run's (its steps may differ).
+        for group, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
+            group["lr"] = base * lr_factor(self.step, self.cfg)
+        self.scheduler._last_lr = [g["lr"] for g in self.optimizer.param_groups]
         _set_rng_state(state["rng"])
 
-    def train_step(self) -> dict[str, float]:
-        batch = collate([self.dataset[(self.step * self.world + self.rank) % len(self.dataset)]], self.device)
+    def batches(self):
+        """Collated batches from the current step on (the rest of its epoch, then further epochs)."""
+        while True:
+            epoch, offset = divmod(self.step, self.steps_per_epoch)
+            keys = epoch_batches(len(self.dataset), self.cfg, epoch, self.rank, self.world)[offset:]
+            # Its own generator: a new loader iterator draws a seed, which must not advance the global RNG
+            # (dropout's), or a resumed run would diverge from the one it continues.
+            generator = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + epoch)
+            loader = torch.utils.data.DataLoader(self.samples, batch_sampler=keys, num_workers=self.cfg.workers,
+                                                 collate_fn=collate, pin_memory=self.device.type == "cuda",
+                                                 generator=generator)
+            for batch in loader:
+                yield to_device(batch, self.device)
+
+    def train_step(self, batch: dict) -> dict[str, float]:
         dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.cfg.amp)
         self.model.train()
         with torch.autocast(self.device.type, dtype=dtype, enabled=dtype is not None):
@@ -132,8 +204,9 @@ class Trainer:
             self.load(out / "last.pth")
             log(f"resumed from {out / 'last.pth'} at step {self.step}")
         history = []
+        batches = self.batches()
         while self.step < self.cfg.steps:
-            terms = self.train_step()
+            terms = self.train_step(next(batches))
             history.append(terms)
             if self.rank == 0 and (self.step % self.cfg.log_every == 0 or self.step == self.cfg.steps):
                 log(f"step {self.step}/{self.cfg.steps} lr {self.scheduler.get_last_lr()[0]:.2e} "

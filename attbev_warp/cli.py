@@ -160,7 +160,8 @@ def _train(args: argparse.Namespace) -> int:
         print("no --dataroot: training on the bundled frame (a smoke test, not a training run)")
         dataset = InfoPklDataset(sample.INFO_FILE, sample.SAMPLE_DIR, size)
     cfg = TrainConfig(lr=args.lr, steps=args.steps, warmup_steps=min(args.warmup, args.steps), amp=args.amp,
-                      seed=args.seed, log_every=args.log_every, checkpoint_every=args.checkpoint_every)
+                      seed=args.seed, log_every=args.log_every, checkpoint_every=args.checkpoint_every,
+                      batch_size=args.batch_size, workers=args.workers, augment=not args.no_augment)
     Trainer(model, dataset, cfg, device).train(args.out, resume=args.resume)
     if torch.distributed.is_initialized():
         torch.distributed.destroy_process_group()
@@ -215,6 +216,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--warmup", type=int, default=100)
     p.add_argument("--amp", default="none", choices=["none", "bf16", "fp16"])
+    p.add_argument("--batch-size", type=int, default=1, help="samples per process and step")
+    p.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
+    p.add_argument("--no-augment", action="store_true", help="train on the test pipeline (no augmentation)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--log-every", type=int, default=10)

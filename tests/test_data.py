@@ -34,6 +34,28 @@ def test_gt_centres_project_onto_center_2d():
     assert len(nearest) == 84 and (nearest < 0.01).sum() >= 81  # the rest belong to the dropped boxes
 
 
+def test_training_sample_of_the_bundled_frame():
+    ds = InfoPklDataset(sample.INFO_FILE, sample.SAMPLE_DIR)
+    test_mode = ds[0]
+    a, b, c = (ds.get(0, np.random.default_rng(seed)) for seed in (1, 1, 2))
+    for key in ("points", "images", "img_aug_matrix", "lidar_aug_matrix", "gt_boxes"):
+        assert np.array_equal(a[key], b[key]), key  # the rng alone decides the sample
+    assert not np.array_equal(a["lidar_aug_matrix"], c["lidar_aug_matrix"])
+    assert all(np.array_equal(v, ds[0][k]) for k, v in test_mode.items() if isinstance(v, np.ndarray))
+    assert a["images"].shape == test_mode["images"].shape and a["images"].dtype == np.float32
+    assert not np.allclose(a["img_aug_matrix"], test_mode["img_aug_matrix"])
+    # The augmented points are the original points moved by lidar_aug (range-filtered, shuffled).
+    from scipy.spatial import cKDTree
+
+    undone = (np.c_[a["points"][:, :3], np.ones(len(a["points"]))] @ np.linalg.inv(a["lidar_aug_matrix"]).T)[:, :3]
+    assert len(a["points"]) > 0.8 * len(test_mode["points"])
+    assert cKDTree(test_mode["points"][:, :3]).query(undone)[0].max() < 1e-4
+    lo, hi = np.asarray(ds.point_cloud_range[:3]), np.asarray(ds.point_cloud_range[3:])
+    assert ((a["points"][:, :3] >= lo) & (a["points"][:, :3] < hi)).all()
+    assert (np.abs(a["gt_boxes"][:, :2]) < 54).all() and (np.abs(a["gt_boxes"][:, 6]) <= np.pi).all()
+    assert len(a["gt_boxes"]) == len(a["gt_labels"]) > 0
+
+
 def test_missing_files_are_named(tmp_path):
     ds = InfoPklDataset(sample.INFO_FILE, tmp_path)
     with pytest.raises(FileNotFoundError, match="LIDAR_TOP.*does not exist under data_root"):

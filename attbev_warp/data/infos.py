@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from attbev_warp.data import augment
+
 _ALLOWED = {
     ("builtins", name) for name in ("dict", "list", "tuple", "set", "frozenset", "int", "float", "str", "bytes", "bool")
 } | {
@@ -85,6 +87,16 @@ def load_camera_image(path: str | Path, image_size) -> tuple[np.ndarray, list[li
     return pixels.transpose(2, 0, 1), [[scale, 0, 0, -x0], [0, scale, 0, -y0], [0, 0, 1, 0], [0, 0, 0, 1]]
 
 
+POINT_CLOUD_RANGE = (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0)  # BEVFusion's: the training range filters
+
+
+def load_image(path: str | Path, image_size, rng=None) -> tuple[np.ndarray, object]:
+    """The test pipeline (:func:`load_camera_image`) or, with an rng, BEVFusion's training ImageAug3D."""
+    if rng is None:
+        return load_camera_image(path, image_size)
+    return augment.load_augmented_camera_image(path, rng, image_size, **augment.TRAIN_IMAGE_AUG)
+
+
 class InfoPklDataset:
     """Samples of an mmdet3d v1.1 info file (test mode: no augmentation, key frame only).
 
@@ -96,12 +108,14 @@ class InfoPklDataset:
     ``ego2global``. Files are read with a restricted unpickler (:func:`load_info_pkl`).
     """
 
-    def __init__(self, info_pkl: str | Path, data_root: str | Path, image_size=(256, 704)):
+    def __init__(self, info_pkl: str | Path, data_root: str | Path, image_size=(256, 704),
+                 point_cloud_range=POINT_CLOUD_RANGE):
         from attbev_warp.nn.head import CLASSES
 
         info = load_info_pkl(info_pkl)
         self.samples = info["data_list"]
         self.data_root, self.image_size = Path(data_root), tuple(image_size)
+        self.point_cloud_range = tuple(point_cloud_range)
         names = {v: k for k, v in info["metainfo"]["categories"].items()}
         self.label_map = {i: CLASSES.index(n) for i, n in names.items() if n in CLASSES}
 
@@ -115,10 +129,15 @@ class InfoPklDataset:
         return path
 
     def __getitem__(self, index: int) -> dict:
+        return self.get(index)
+
+    def get(self, index: int, rng=None) -> dict:
+        """Sample ``index``; with a ``numpy.random.Generator``, through BEVFusion's training augmentations
+        (:mod:`attbev_warp.data.augment`: images while loading, then the LiDAR side and range filters)."""
         s = self.samples[index]
         points = np.fromfile(self._file(s["lidar_points"]["lidar_path"]), dtype=np.float32).reshape(-1, s["lidar_points"]["num_pts_feats"])
         points = np.c_[points[:, :4], np.zeros(len(points), dtype=np.float32)]  # key frame: time lag 0
-        images, augs = zip(*(load_camera_image(self._file(s["images"][cam]["img_path"]), self.image_size) for cam in CAMERAS))
+        images, augs = zip(*(load_image(self._file(s["images"][cam]["img_path"]), self.image_size, rng) for cam in CAMERAS))
         rig = camera_rig(s, CAMERAS)
         boxes, labels = [], []
         for inst in s["instances"]:
@@ -127,7 +146,7 @@ class InfoPklDataset:
             x, y, z, dx, dy, dz, yaw = inst["bbox_3d"]  # gravity centre in the info file
             boxes.append([x, y, z - dz / 2, dx, dy, dz, yaw, *np.nan_to_num(inst["velocity"])])
             labels.append(self.label_map[inst["bbox_label_3d"]])
-        return {
+        item = {
             "points": points,
             "images": np.stack(images),
             "lidar2image": rig["lidar2image"],
@@ -141,6 +160,7 @@ class InfoPklDataset:
             "lidar2ego": np.asarray(s["lidar_points"]["lidar2ego"]),
             "ego2global": np.asarray(s["ego2global"]),
         }
+        return item if rng is None else augment.augment_train(item, rng, self.point_cloud_range)
 
 
 def collate(items: list[dict], device="cpu") -> dict:

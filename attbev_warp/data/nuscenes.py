@@ -1,12 +1,13 @@
-"""nuScenes samples through nuscenes-devkit, in the detector's batch format (test mode).
+"""nuScenes samples through nuscenes-devkit, in the detector's batch format.
 
 ``NuScenesDataset(dataroot, version, split, sweeps=9)`` yields per sample what
 :class:`~attbev_warp.data.infos.InfoPklDataset` yields: the LiDAR key frame plus the nearest
 ``sweeps`` earlier sweeps moved into the key frame (5th column = time lag in s; sweep points within
 1 m of the sensor in x and y removed, as mmdet3d does), the six cameras through BEVFusion's test
 pipeline with their calibration, and the GT in the LiDAR frame (x, y, z_bottom, dx, dy, dz, yaw,
-vx, vy) in BEVFusion's class order, boxes with no LiDAR or radar point dropped. Deterministic: no
-augmentation, nearest sweeps.
+vx, vy) in BEVFusion's class order, boxes with no LiDAR or radar point dropped. ``dataset[i]`` is
+the test pipeline (deterministic, nearest sweeps); ``dataset.get(i, rng)`` adds BEVFusion's training
+augmentations (:mod:`attbev_warp.data.augment`), drawn from ``rng`` alone.
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from attbev_warp.data.infos import CAMERAS, load_camera_image
+from attbev_warp.data import augment
+from attbev_warp.data.infos import CAMERAS, POINT_CLOUD_RANGE, load_image
 
 
 def _pose(record: dict) -> np.ndarray:
@@ -47,7 +49,8 @@ def split_scenes(nusc, split: str) -> set[str]:
 class NuScenesDataset:
     """See the module doc. ``image_size`` is the network input (H, W)."""
 
-    def __init__(self, dataroot: str | Path, version: str, split: str, sweeps: int = 9, image_size=(256, 704)):
+    def __init__(self, dataroot: str | Path, version: str, split: str, sweeps: int = 9, image_size=(256, 704),
+                 point_cloud_range=POINT_CLOUD_RANGE):
         from nuscenes import NuScenes
 
         from attbev_warp.nn.head import CLASSES
@@ -59,6 +62,7 @@ class NuScenesDataset:
         if not self.samples:
             raise ValueError(f"split {split!r} has no samples in {dataroot} ({version})")
         self.sweeps, self.image_size, self.classes = sweeps, tuple(image_size), CLASSES
+        self.point_cloud_range = tuple(point_cloud_range)  # the training range filters (get with an rng)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -102,6 +106,11 @@ class NuScenesDataset:
         return np.asarray(boxes, dtype=np.float32).reshape(-1, 9), np.asarray(labels, dtype=np.int64)
 
     def __getitem__(self, index: int) -> dict:
+        return self.get(index)
+
+    def get(self, index: int, rng=None) -> dict:
+        """Sample ``index``; with a ``numpy.random.Generator``, through BEVFusion's training augmentations
+        (:mod:`attbev_warp.data.augment`: images while loading, then the LiDAR side and range filters)."""
         sample = self.samples[index]
         lidar_sd = self.nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
         lidar_cs = self.nusc.get("calibrated_sensor", lidar_sd["calibrated_sensor_token"])
@@ -109,7 +118,7 @@ class NuScenesDataset:
         images, augs, lidar2cam, cam2img = [], [], [], []
         for cam in CAMERAS:
             sd = self.nusc.get("sample_data", sample["data"][cam])
-            pixels, aug = load_camera_image(Path(self.nusc.dataroot) / sd["filename"], self.image_size)
+            pixels, aug = load_image(Path(self.nusc.dataroot) / sd["filename"], self.image_size, rng)
             images.append(pixels)
             augs.append(aug)
             # LiDAR -> global (at the LiDAR time) -> camera (at the camera time): includes ego motion.
@@ -119,7 +128,7 @@ class NuScenesDataset:
             cam2img.append(k)
         lidar2cam, cam2img = np.stack(lidar2cam), np.stack(cam2img)
         gt_boxes, gt_labels = self.gt(sample, lidar_to_global)
-        return {
+        item = {
             "points": self._points(lidar_sd, lidar_to_global),
             "images": np.stack(images),
             "lidar2image": cam2img @ lidar2cam,
@@ -133,3 +142,4 @@ class NuScenesDataset:
             "lidar2ego": _pose(lidar_cs),
             "ego2global": _pose(self.nusc.get("ego_pose", lidar_sd["ego_pose_token"])),
         }
+        return item if rng is None else augment.augment_train(item, rng, self.point_cloud_range)

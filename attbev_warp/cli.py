@@ -60,6 +60,20 @@ def _model(args: argparse.Namespace, what: str):
     return model
 
 
+def _init_distributed(device: str) -> tuple[str, int, int]:
+    """Under torchrun (WORLD_SIZE > 1): one process per device, NCCL on CUDA, gloo on CPU.
+    Returns (this process's device, rank, world size)."""
+    import os
+
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return device, 0, 1
+    if device.startswith("cuda"):
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
+        torch.cuda.set_device(device)
+    torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return device, torch.distributed.get_rank(), torch.distributed.get_world_size()
+
+
 def _no_cuda(args: argparse.Namespace, command: str) -> bool:
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         print(f"attbev {command}: --device cuda asked for, but torch sees no CUDA device", file=sys.stderr)
@@ -104,6 +118,8 @@ def _infer(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    """Inference over the split (under torchrun: rank r takes samples r, r + world, ...; rank 0 gathers
+    everything in split order), then DetectionEval on rank 0."""
     import time
     from pathlib import Path
 
@@ -115,19 +131,28 @@ def _eval(args: argparse.Namespace) -> int:
 
     if _no_cuda(args, "eval"):
         return 2
+    args.device, rank, world = _init_distributed(args.device)
     model = _model(args, "the metrics only show that the pipeline runs")
     dataset = NuScenesDataset(args.dataroot, args.version, args.split, args.sweeps, model.cfg.image_size)
-    detections, samples = [], []
+    mine = []
     t0 = time.perf_counter()
-    for i in tqdm(range(len(dataset)), desc=f"{args.preset} on {args.split}", unit="sample"):
+    for i in tqdm(range(rank, len(dataset), world), desc=f"{args.preset} on {args.split}", unit="sample", disable=rank > 0):
         batch = collate([dataset[i]], args.device)
         (det,) = model.predict(batch)
-        detections.append({k: v.cpu() for k, v in det._asdict().items()})
-        samples.append(batch["samples"][0])
+        mine.append((i, {k: v.cpu() for k, v in det._asdict().items()}, batch["samples"][0]))
     seconds = time.perf_counter() - t0
-    print(f"{len(dataset)} samples in {seconds:.1f} s: {len(dataset) / seconds:.2f} samples/s (data loading included)")
+    if world > 1:
+        parts = [None] * world
+        torch.distributed.all_gather_object(parts, mine)
+        torch.distributed.destroy_process_group()
+        if rank > 0:
+            return 0
+        mine = sorted((item for part in parts for item in part), key=lambda item: item[0])
+    _, detections, samples = zip(*mine) if mine else ((), (), ())
+    print(f"{len(dataset)} samples in {seconds:.1f} s on {world} process(es): {len(dataset) / seconds:.2f} samples/s "
+          "(data loading included)")
     out = Path(args.out)
-    report = evaluate(to_nuscenes_results(detections, samples), args.dataroot, args.version, args.split, out)
+    report = evaluate(to_nuscenes_results(list(detections), list(samples)), args.dataroot, args.version, args.split, out)
     print(format_report(report), end="")
     print(f"wrote {out / 'results_nusc.json'}, {out / 'report.md'}, {out / 'report.json'}")
     return 0
@@ -140,14 +165,7 @@ def _train(args: argparse.Namespace) -> int:
     from attbev_warp.models import build_model, load_bevfusion_checkpoint
     from attbev_warp.train.trainer import TrainConfig, Trainer
 
-    import os
-
-    device = args.device
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # launched by torchrun: one process per device
-        if device.startswith("cuda"):
-            device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
-            torch.cuda.set_device(device)
-        torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    device, _, _ = _init_distributed(args.device)
     torch.manual_seed(args.seed)
     model = build_model(_config(args))
     if args.init:

@@ -28,3 +28,12 @@ def one_step(root: str, out: str) -> dict:
     trainer.train(out, log=lambda _: None)
     # Parameters only: BatchNorm running statistics are per-rank buffers, updated from each rank's own batch.
     return {k: v.detach().clone() for k, v in trainer.model.named_parameters()}
+
+
+def eval_worker(rank: int, world: int, port: int, root: str, out: str) -> None:
+    """``attbev eval`` as torchrun would start it (the CLI initialises the gloo group from the environment)."""
+    from attbev_warp import cli
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
+                      LOCAL_RANK=str(rank))
+    assert cli.main(["eval", "--dataroot", root, "--preset", "attbev-tiny", "--sweeps", "0", "--out", out]) == 0

@@ -29,3 +29,21 @@ def test_two_process_gloo_step(tmp_path):
     assert (out / "last.pth").exists()  # rank 0 wrote the checkpoint
     alone = one_step(str(root), str(tmp_path / "alone"))  # one process: sample 0 only
     assert any(not torch.equal(alone[k], rank0[k]) for k in alone)  # the DDP step also used rank 1's sample
+
+
+def test_two_process_eval_matches_one_process(tmp_path):
+    import json
+
+    from attbev_warp import cli
+    from attbev_warp.data.synthetic import build_synthetic_nuscenes
+
+    from ddp_worker import eval_worker
+
+    root = str(build_synthetic_nuscenes(tmp_path / "nusc"))
+    mp.spawn(eval_worker, args=(2, free_port(), root, str(tmp_path / "two")), nprocs=2)
+    assert cli.main(["eval", "--dataroot", root, "--preset", "attbev-tiny", "--sweeps", "0", "--out", str(tmp_path / "one")]) == 0
+    two, one = (json.loads((tmp_path / d / "results_nusc.json").read_text()) for d in ("two", "one"))
+    assert two["results"].keys() == one["results"].keys() and len(one["results"]) == 12  # every sample, once
+    assert two == one  # the same detections, gathered from both ranks
+    metrics = [json.loads((tmp_path / d / "report.json").read_text()) for d in ("two", "one")]
+    assert metrics[0] == metrics[1]

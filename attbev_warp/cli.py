@@ -60,12 +60,20 @@ def _model(args: argparse.Namespace, what: str):
     return model
 
 
+def _bench_train(args: argparse.Namespace) -> int:
+    from attbev_warp.bench import train
+
+    if _no_cuda(args, "bench train"):
+        return 2
+    return train.main(args)
+
+
 def _init_distributed(device: str) -> tuple[str, int, int]:
-    """Under torchrun (WORLD_SIZE > 1): one process per device, NCCL on CUDA, gloo on CPU.
-    Returns (this process's device, rank, world size)."""
+    """Under torchrun (it sets RANK and WORLD_SIZE, also for one process): one process per device, NCCL on
+    CUDA, gloo on CPU. Returns (this process's device, rank, world size)."""
     import os
 
-    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+    if "RANK" not in os.environ or "WORLD_SIZE" not in os.environ:
         return device, 0, 1
     if device.startswith("cuda"):
         device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
@@ -141,7 +149,7 @@ def _eval(args: argparse.Namespace) -> int:
         (det,) = model.predict(batch)
         mine.append((i, {k: v.cpu() for k, v in det._asdict().items()}, batch["samples"][0]))
     seconds = time.perf_counter() - t0
-    if world > 1:
+    if torch.distributed.is_initialized():
         parts = [None] * world
         torch.distributed.all_gather_object(parts, mine)
         torch.distributed.destroy_process_group()
@@ -179,7 +187,8 @@ def _train(args: argparse.Namespace) -> int:
         dataset = InfoPklDataset(sample.INFO_FILE, sample.SAMPLE_DIR, size)
     cfg = TrainConfig(lr=args.lr, steps=args.steps, warmup_steps=min(args.warmup, args.steps), amp=args.amp,
                       seed=args.seed, log_every=args.log_every, checkpoint_every=args.checkpoint_every,
-                      batch_size=args.batch_size, workers=args.workers, augment=not args.no_augment)
+                      batch_size=args.batch_size, workers=args.workers, augment=not args.no_augment,
+                      schedule=args.schedule)
     Trainer(model, dataset, cfg, device).train(args.out, resume=args.resume)
     if torch.distributed.is_initialized():
         torch.distributed.destroy_process_group()
@@ -196,6 +205,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--iters", type=int, default=0, help="timed calls per case (default 100 on CUDA, 5 on CPU)")
     p.add_argument("--json", metavar="PATH", help="also write the rows as JSON")
     p.set_defaults(func=_bench_ops)
+    p = bench.add_parser("train", help="data-loading throughput and training step time / peak memory")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--preset", default="attbev")
+    p.add_argument("--batch", type=int, nargs="+", default=[1])
+    p.add_argument("--amp", default="none", choices=["none", "bf16", "fp16"])
+    p.add_argument("--workers", type=int, nargs="+", default=[0, 2])
+    p.add_argument("--iters", type=int, default=5)
+    p.set_defaults(func=_bench_train)
+
     def model_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--preset", default="attbev", help="attbev (default), bevfusion, attbev-tiny, bevfusion-tiny")
         p.add_argument("--config", help="a config file (YAML or JSON, as print-config writes) instead of --preset")
@@ -234,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=2e-4)
     p.add_argument("--warmup", type=int, default=100)
     p.add_argument("--amp", default="none", choices=["none", "bf16", "fp16"])
+    p.add_argument("--schedule", default="cosine", choices=["cosine", "cyclic"],
+                   help="warm-up + cosine (BEVFusion's fusion stage) or cyclic (its LiDAR-only stage)")
     p.add_argument("--batch-size", type=int, default=1, help="samples per process and step")
     p.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
     p.add_argument("--no-augment", action="store_true", help="train on the test pipeline (no augmentation)")

@@ -109,8 +109,15 @@ def test_trainer_checkpoints_atomically_and_resumes_exactly(tmp_path):
 
 
 def test_lr_schedule():
-    from attbev_warp.train.trainer import TrainConfig, lr_factor
+    from attbev_warp.train.trainer import TrainConfig, lr_factor, momentum_factor
 
     cfg = TrainConfig(steps=100, warmup_steps=10, min_lr_ratio=0.01)
     assert lr_factor(0, cfg) == pytest.approx(0.1) and lr_factor(9, cfg) == pytest.approx(1.0)
     assert lr_factor(100, cfg) == pytest.approx(0.01) and 0.01 < lr_factor(55, cfg) < 1.0
+    assert momentum_factor(50, cfg) == 1.0
+    # mmdet3d's cyclic policy over 20 "epochs" of 5 steps: up to x10 at epoch 8, down to x1e-4 at 20.
+    cyc = TrainConfig(steps=100, schedule="cyclic")
+    lrs = [lr_factor(s, cyc) for s in range(101)]
+    assert lrs[0] == pytest.approx(1.0) and lrs[40] == pytest.approx(10.0) and lrs[100] == pytest.approx(1e-4)
+    assert lrs.index(max(lrs)) == 40 and all(a <= b for a, b in zip(lrs[:40], lrs[1:41]))
+    assert momentum_factor(40, cyc) == pytest.approx(0.85 / 0.95) and momentum_factor(100, cyc) == pytest.approx(1.0)

@@ -123,6 +123,12 @@ def test_cli_infer_on_the_bundled_frame(tmp_path, capsys):
     assert len(det["boxes"]) == len(det["scores"]) == len(det["labels"]) > 0 and len(det["boxes"][0]) == 9
 
 
+def test_cli_bench_train_smoke(capsys):
+    assert cli.main(["bench", "train", "--preset", "attbev-tiny", "--iters", "1", "--workers", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "0 workers:" in out and "samples/s" in out and "batch 1:" in out and "ms/step" in out
+
+
 def test_cli_train_smoke_and_resume(tmp_path, capsys):
     args = ["train", "--preset", "attbev-tiny", "--steps", "2", "--warmup", "1", "--log-every", "1", "--out", str(tmp_path)]
     assert cli.main(args) == 0

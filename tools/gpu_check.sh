@@ -4,7 +4,7 @@
 # earlier runs) and this project's wheel from .whl/ (pip wheel --no-deps --no-build-isolation . -w .whl),
 # then run the CUDA tests and the GPU benchmarks, writing logs and JSON under $OUT.
 #   usage: bash tools/gpu_check.sh [bench families...]      (default: all families; "none": no bench)
-#   env: TESTS=0 skips the tests; PROFILE="family:case family:case" adds torch.profiler tables.
+#   env: TESTS=0 skips the tests, TEST_K="expr" picks them; PROFILE="family:regex ..." adds torch.profiler tables.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 repo=$(pwd)
@@ -20,7 +20,7 @@ pip install -q --no-index --no-deps --upgrade --target /tmp/site .whl/*.whl || e
 export PYTHONPATH=/tmp/site
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$out/gpu.txt"
 rm -rf /tmp/t && cp -r tests /tmp/t
-[ "${TESTS:-1}" = 0 ] || (cd /tmp/t && timeout "${TEST_TIMEOUT:-240}" python -m pytest -q -p no:cacheprovider -k "cuda or current_stream or contention" \
+[ "${TESTS:-1}" = 0 ] || (cd /tmp/t && timeout "${TEST_TIMEOUT:-240}" python -m pytest -q -p no:cacheprovider -k "${TEST_K:-cuda or current_stream or contention}" \
   > "$out/tests.log" 2>&1; tail -3 "$out/tests.log")
 for spec in ${PROFILE:-}; do
   (cd /tmp && timeout 200 python -m attbev_warp.bench.profile --device cuda --family "${spec%%:*}" --case "${spec#*:}" \

@@ -34,6 +34,7 @@ class TrainConfig:
     weight_decay: float = 0.01
     grad_clip: float = 35.0
     steps: int = 1000
+    schedule: str = "cosine"  # "cosine": warm-up + cosine (fusion stage); "cyclic": BEVFusion's LiDAR-only stage
     warmup_steps: int = 100
     min_lr_ratio: float = 1e-3
     amp: str = "none"  # "none", "bf16" or "fp16" (fp16 uses a GradScaler; CUDA only)
@@ -46,12 +47,38 @@ class TrainConfig:
     augment: bool = False  # dataset.get(index, rng): the training augmentations
 
 
+CYCLIC_UP = 0.4  # the cyclic schedule's rising part: epochs 0 -> 8 of 20
+CYCLIC_PEAK, CYCLIC_END = 10.0, 1e-4  # lr x 10 at the top, lr x 1e-4 at the end
+CYCLIC_MOMENTUM = 0.85 / 0.95  # beta1 x this at the top of the cycle, back to x 1 at the end
+
+
+def _cosine(a: float, b: float, t: float) -> float:
+    """From a (t = 0) to b (t = 1) along half a cosine."""
+    return b + (a - b) * 0.5 * (1 + math.cos(math.pi * min(max(t, 0.0), 1.0)))
+
+
 def lr_factor(step: int, cfg: TrainConfig) -> float:
-    """Linear warm-up then cosine decay to min_lr_ratio."""
+    """cosine: linear warm-up, then cosine decay to min_lr_ratio. cyclic (mmdet3d's cyclic policy, iteration
+    based): cosine up to CYCLIC_PEAK over the first CYCLIC_UP of the steps, then down to CYCLIC_END."""
+    if cfg.schedule == "cyclic":
+        up = max(1, round(CYCLIC_UP * cfg.steps))
+        if step < up:
+            return _cosine(1.0, CYCLIC_PEAK, step / up)
+        return _cosine(CYCLIC_PEAK, CYCLIC_END, (step - up) / max(1, cfg.steps - up))
     if step < cfg.warmup_steps:
         return (step + 1) / cfg.warmup_steps
-    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
-    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return _cosine(1.0, cfg.min_lr_ratio, progress)
+
+
+def momentum_factor(step: int, cfg: TrainConfig) -> float:
+    """beta1 multiplier: 1 for cosine; cyclic: down to CYCLIC_MOMENTUM while the lr rises, back to 1 after."""
+    if cfg.schedule != "cyclic":
+        return 1.0
+    up = max(1, round(CYCLIC_UP * cfg.steps))
+    if step < up:
+        return _cosine(1.0, CYCLIC_MOMENTUM, step / up)
+    return _cosine(CYCLIC_MOMENTUM, 1.0, (step - up) / max(1, cfg.steps - up))
 
 
 def _rng_state() -> dict:
@@ -127,14 +154,17 @@ class Trainer:
     def __init__(self, model: BEVFusion, dataset, cfg: TrainConfig, device="cpu"):
         if cfg.amp not in ("none", "bf16", "fp16"):
             raise ValueError(f"amp must be 'none', 'bf16' or 'fp16', got {cfg.amp!r}")
+        if cfg.schedule not in ("cosine", "cyclic"):
+            raise ValueError(f"schedule must be 'cosine' or 'cyclic', got {cfg.schedule!r}")
         self.model, self.dataset, self.cfg, self.device = model.to(device), dataset, cfg, torch.device(device)
         dist = torch.distributed
         self.rank, self.world = (dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized() else (0, 1)
         self.net = model
-        if self.world > 1:
+        if dist.is_available() and dist.is_initialized():  # also for one process (torchrun --nproc_per_node=1)
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.net = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
         self.optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.beta1 = self.optimizer.param_groups[0]["betas"][0]
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: lr_factor(s, cfg))
         self.scaler = torch.amp.GradScaler(enabled=cfg.amp == "fp16" and self.device.type == "cuda")
         self.samples = TrainSamples(dataset, cfg.seed, cfg.augment)
@@ -192,6 +222,8 @@ class Trainer:
         self.scaler.scale(loss).backward()
         self.scaler.unscale_(self.optimizer)
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
+        for group in self.optimizer.param_groups:
+            group["betas"] = (self.beta1 * momentum_factor(self.step, self.cfg), group["betas"][1])
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.scheduler.step()

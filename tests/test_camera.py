@@ -298,3 +298,19 @@ def test_compile_fullgraph_camera_family():
     torch.testing.assert_close(compiled(depth, feats), view_transform(depth, feats))
     geo = torch.compile(lambda *r: camera.frustum_geometry(*r, **SMALL), fullgraph=True)
     torch.testing.assert_close(geo(*rig), geometry)
+
+
+def test_view_transform_ops_under_autocast(device):
+    """Autocast turns matmuls half precision; the matrices that feed the kernels must stay float32."""
+    rig = [t.float().to(device) for t in random_rig(1, 2)]
+    want = camera.frustum_geometry(*rig, **SMALL)
+    points = [torch.randn(300, 4, device=device) * 10]
+    lidar2image = torch.eye(4, device=device).expand(1, 2, 4, 4).contiguous()
+    depth = camera.points_to_depth(points, lidar2image, rig[2], rig[3], (32, 64))
+    dtype = torch.bfloat16 if device.type == "cpu" else torch.float16
+    with torch.autocast(device.type, dtype=dtype):
+        assert torch.equal(camera.frustum_geometry(*rig, **SMALL), want)
+        assert torch.equal(camera.points_to_depth(points, lidar2image, rig[2], rig[3], (32, 64)), depth)
+    with pytest.raises(TypeError, match="must be float32"):
+        camera._frustum_geometry_op(*camera.frustum_values(SMALL["image_size"], SMALL["feature_size"], SMALL["dbound"], device),
+                                    *(t.half() for t in camera._frustum_transforms(*rig)))

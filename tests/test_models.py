@@ -113,6 +113,26 @@ def test_cuda_forward_matches_cpu(preset):
     torch.testing.assert_close(got_heat.cpu(), want_heat, rtol=1e-3, atol=1e-3)
 
 
+def test_tiny_detector_trains_under_autocast(device):
+    """Forward and backward of the whole tiny detector under autocast (bf16 on CPU, fp16 on CUDA): the Warp ops
+    take half inputs and keep their matrix math in float32; features stay close to the float32 ones."""
+    torch.manual_seed(0)
+    model = build_model("attbev-tiny").to(device)
+    batch = sample.sample_batch(model.cfg.image_size, device=device)
+    dtype = torch.bfloat16 if device.type == "cpu" else torch.float16
+    with torch.no_grad():
+        want = model.eval().extract_feat(batch)
+        with torch.autocast(device.type, dtype=dtype):
+            got = model.extract_feat(batch)
+    assert torch.isfinite(got).all() and (got.float() - want).abs().max() < 0.05 * want.abs().max()
+    model.train()
+    with torch.autocast(device.type, dtype=dtype):
+        out = model(batch)
+    sum(v.float().mean() for v in out.values() if v.is_floating_point()).backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert len(grads) > 100 and all(torch.isfinite(g).all() for g in grads)
+
+
 @requires_cuda
 def test_full_attbev_predicts_on_cuda():
     """The full-size AttBEV preset runs the bundled frame end to end on the GPU (random weights)."""

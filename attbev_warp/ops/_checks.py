@@ -16,6 +16,11 @@ INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
 MAX_PACKED_KEYS = 1 << 62
 
 
+def full_precision(like: torch.Tensor):
+    """A context without autocast on like's device: the matrix math that feeds kernels stays float32."""
+    return torch.autocast(like.device.type, enabled=False)
+
+
 def tensor(name: str, t, ndim: int | None = None, dtypes=None, device: torch.device | None = None) -> None:
     if not isinstance(t, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")

@@ -105,13 +105,15 @@ def _frustum_transforms(cam2lidar, camera_intrinsics, img_aug, lidar_aug):
     translation of lidar_aug * cam2lidar * K^-1 (BEVFusion's get_geometry chain, combined)."""
     b, n = cam2lidar.shape[:2]
     f = lambda t: t.float()  # noqa: E731 - BEVFusion runs the view transform in float32
-    aug_rot = f(lidar_aug[:, None, :3, :3]).expand(b, n, 3, 3)
-    aug_trans = f(lidar_aug[:, None, :3, 3]).expand(b, n, 3)
-    combine = f(cam2lidar[..., :3, :3]) @ torch.inverse(f(camera_intrinsics[..., :3, :3]))
-    to_lidar_rot = aug_rot @ combine
-    to_lidar_trans = (aug_rot @ f(cam2lidar[..., :3, 3, None]))[..., 0] + aug_trans
-    undo_img_rot = torch.inverse(f(img_aug[..., :3, :3]))
-    img_trans = f(img_aug[..., :3, 3])
+    # Under autocast a matmul would come out in half precision: the kernels read float32 matrices.
+    with _checks.full_precision(cam2lidar):
+        aug_rot = f(lidar_aug[:, None, :3, :3]).expand(b, n, 3, 3)
+        aug_trans = f(lidar_aug[:, None, :3, 3]).expand(b, n, 3)
+        combine = f(cam2lidar[..., :3, :3]) @ torch.inverse(f(camera_intrinsics[..., :3, :3]))
+        to_lidar_rot = aug_rot @ combine
+        to_lidar_trans = (aug_rot @ f(cam2lidar[..., :3, 3, None]))[..., 0] + aug_trans
+        undo_img_rot = torch.inverse(f(img_aug[..., :3, :3]))
+        img_trans = f(img_aug[..., :3, 3])
     return tuple(t.reshape(b * n, *t.shape[2:]).contiguous() for t in (undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans))
 
 
@@ -610,8 +612,9 @@ def points_to_depth(
     sample = torch.repeat_interleave(torch.arange(b, device=dev, dtype=torch.int32),
                                      torch.tensor([len(p) for p in points], device=dev))
     h, w = (int(v) for v in image_size)
-    undo_rot = torch.inverse(lidar_aug[:, :3, :3].float()).contiguous()
-    trans = lidar_aug[:, :3, 3].float().contiguous()
+    with _checks.full_precision(lidar_aug):
+        undo_rot = torch.inverse(lidar_aug[:, :3, :3].float()).contiguous()
+        trans = lidar_aug[:, :3, 3].float().contiguous()
     depth = torch.ops.attbev.points_to_depth(
         xyz, sample, undo_rot, trans, lidar2image.float().reshape(b * n, 4, 4).contiguous(),
         img_aug.float().reshape(b * n, 4, 4).contiguous(), n, h, w,

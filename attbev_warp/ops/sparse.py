@@ -133,6 +133,9 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor) -> Tensor:
             f"weight must be [Cout, K, Cin] with K = kmap.shape[0] = {kmap.shape[0]} and Cin = features.shape[1] = "
             f"{features.shape[1]}, got {list(weight.shape)}"
         )
+    device = features.device.type
+    if torch.is_autocast_enabled(device):  # a custom op is not cast by autocast: take its dtype here
+        features = features.to(torch.get_autocast_dtype(device))
     return torch.ops.attbev.sparse_conv(features, weight.to(features.dtype), kmap)
 
 
@@ -193,7 +196,7 @@ def _sparse_conv_setup(ctx, inputs, output):
 def _sparse_conv_backward(ctx, grad_out):
     features, weight, kmap = ctx.saved_tensors
     cout, k, cin = weight.shape
-    grad_out = grad_out.contiguous()
+    grad_out = grad_out.to(features.dtype).contiguous()
     # d features: the transposed map gathers output gradients per input (no scatter-add).
     tmap = transpose_kernel_map(kmap, features.shape[0])
     grad_features = _conv_through(grad_out, weight.permute(1, 0, 2).reshape(k * cout, cin), tmap)

@@ -97,31 +97,53 @@ def _print_config(args: argparse.Namespace) -> int:
 
 
 def _infer(args: argparse.Namespace) -> int:
+    """One sample (the bundled real frame, or sample --index of an mmdet3d info file): per-stage timings,
+    the top boxes, and with --out: detections.json, bev.png and cameras.png."""
     import json
-    import time
+    from pathlib import Path
 
     from attbev_warp.data import sample
+    from attbev_warp.data.infos import InfoPklDataset, collate
+    from attbev_warp.models import StageTimer
     from attbev_warp.nn.head import CLASSES
 
     if _no_cuda(args, "infer"):
         return 2
+    random = args.checkpoint is None
     model = _model(args, "the boxes below are meaningless (they show the pipeline runs)")
-    batch = sample.sample_batch(model.cfg.image_size, args.device)
-    t0 = time.perf_counter()
-    (det,) = model.predict(batch)
-    seconds = time.perf_counter() - t0
-    print(f"{args.preset} on the bundled nuScenes frame {batch['token']} ({args.device}): "
-          f"{det.boxes.shape[0]} boxes in {seconds:.2f} s")
+    info = Path(args.sample) if args.sample else sample.INFO_FILE
+    dataset = InfoPklDataset(info, args.data_root or (info.parent if args.sample else sample.SAMPLE_DIR), model.cfg.image_size)
+    item = dataset[args.index]
+    batch = collate([item], args.device)
+    model.predict(batch)  # warm-up: Warp modules load and compile, the bev_pool plan is built
+    timer = StageTimer(args.device)
+    (det,) = model.predict(batch, timer)
+    total = sum(timer.times.values())
+    label = " (RANDOM WEIGHTS: NOT DETECTIONS)" if random else ""
+    print(f"{args.preset} on {batch['token']} ({args.device}): {det.boxes.shape[0]} boxes in {total * 1e3:.1f} ms{label}")
+    print(f"{'stage':<28}{'ms':>9}")
+    for name, seconds in timer.times.items():
+        print(f"{name:<28}{seconds * 1e3:>9.1f}")
     print(f"{'class':<22}{'score':>7}   x, y, z_bottom, dx, dy, dz, yaw, vx, vy (LiDAR frame)")
     order = det.scores.argsort(descending=True)[: args.top]
     for i in order.tolist():
         box = ", ".join(f"{v:.2f}" for v in det.boxes[i].tolist())
         print(f"{CLASSES[int(det.labels[i])]:<22}{float(det.scores[i]):>7.3f}   {box}")
     if args.out:
-        with open(args.out, "w") as f:
+        from attbev_warp import viz
+
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        boxes, scores, labels = (t.cpu().numpy() for t in (det.boxes, det.scores, det.labels))
+        with open(out / "detections.json", "w") as f:
             json.dump({"token": batch["token"], "preset": args.preset, "checkpoint": args.checkpoint,
-                       "boxes": det.boxes.tolist(), "scores": det.scores.tolist(), "labels": det.labels.tolist()}, f)
-        print(f"wrote {args.out}")
+                       "random_weights": random, "boxes": boxes.tolist(), "scores": scores.tolist(),
+                       "labels": labels.tolist(), "stage_ms": {k: v * 1e3 for k, v in timer.times.items()}}, f)
+        title = f"{args.preset} on {batch['token']}" + (" - RANDOM WEIGHTS: THESE BOXES ARE NOT DETECTIONS" if random else "")
+        viz.draw_bev(out / "bev.png", item["points"], boxes, scores, labels, item["gt_boxes"], title + " (GT green)")
+        viz.camera_mosaic(out / "cameras.png", item["images"], item["lidar2image"], item["img_aug_matrix"], boxes,
+                          scores, labels, item["gt_boxes"], title + " (GT green)")
+        print(f"wrote {out / 'detections.json'}, {out / 'bev.png'}, {out / 'cameras.png'}")
     return 0
 
 
@@ -226,11 +248,14 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--checkpoint", help="mmdet3d BEVFusion weights (.pth); without it the weights are random")
         p.add_argument("--device", default="cpu")
 
-    p = sub.add_parser("infer", help="run a detector on the bundled real nuScenes frame")
+    p = sub.add_parser("infer", help="run a detector on one sample (default: the bundled real nuScenes frame)")
+    p.add_argument("sample", nargs="?", help="an mmdet3d v1.1 info .pkl (default: the bundled frame's)")
+    p.add_argument("--data-root", help="folder holding the info file's LiDAR and image files (default: its folder)")
+    p.add_argument("--index", type=int, default=0, help="which sample of the info file")
     model_args(p)
     run_args(p)
     p.add_argument("--top", type=int, default=10, help="boxes to print")
-    p.add_argument("--out", metavar="PATH", help="also write the detections as JSON")
+    p.add_argument("--out", metavar="DIR", help="write detections.json, bev.png and cameras.png there")
     p.set_defaults(func=_infer)
     p = sub.add_parser("eval", help="run a detector over a nuScenes split and evaluate it (nuscenes-devkit)")
     p.add_argument("--dataroot", required=True)

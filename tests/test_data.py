@@ -34,6 +34,28 @@ def test_gt_centres_project_onto_center_2d():
     assert len(nearest) == 84 and (nearest < 0.01).sum() >= 81  # the rest belong to the dropped boxes
 
 
+def test_viz_projection_lands_gt_centres_on_center_2d():
+    """viz.project (what the camera mosaic draws with) puts the GT centres on the annotations' center_2d,
+    moved by the network input's img_aug."""
+    from attbev_warp import viz
+
+    item = InfoPklDataset(sample.INFO_FILE, sample.SAMPLE_DIR)[0]
+    raw = infos.load_info_pkl(sample.INFO_FILE)["data_list"][0]
+    centres = item["gt_boxes"][:, :3].astype(np.float64)
+    centres[:, 2] += item["gt_boxes"][:, 5] / 2
+    hits = 0
+    for n, cam in enumerate(CAMERAS):
+        pix, front = viz.project(centres[:, None], item["lidar2image"][n], item["img_aug_matrix"][n])
+        aug = item["img_aug_matrix"][n]
+        for ci in raw["cam_instances"][cam]:
+            want = aug[:2, :2] @ np.asarray(ci["center_2d"]) + aug[:2, 3]
+            hits += np.linalg.norm(pix[front[:, 0], 0] - want, axis=1).min() < 0.01
+    assert hits >= 81
+    corners = viz.box_corners(np.array([[0, 0, 0, 4, 2, 1, np.pi / 2, 0, 0]]))[0]
+    np.testing.assert_allclose(corners[:4, :2], [[-1, 2], [-1, -2], [1, -2], [1, 2]], atol=1e-12)
+    assert (corners[:4, 2] == 0).all() and (corners[4:, 2] == 1).all()
+
+
 def test_training_sample_of_the_bundled_frame():
     ds = InfoPklDataset(sample.INFO_FILE, sample.SAMPLE_DIR)
     test_mode = ds[0]

@@ -115,12 +115,22 @@ def test_descriptor_matches_from_torch():
 
 
 def test_cli_infer_on_the_bundled_frame(tmp_path, capsys):
-    path = tmp_path / "det.json"
-    assert cli.main(["infer", "--preset", "attbev-tiny", "--top", "3", "--out", str(path)]) == 0
+    from PIL import Image
+
+    from attbev_warp.data import sample
+
+    assert cli.main(["infer", "--preset", "attbev-tiny", "--top", "3", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "weights are random" in out and "ca9a282c9e77460f8360f564131a8af5" in out
-    det = json.loads(path.read_text())
+    assert "weights are random" in out and "RANDOM WEIGHTS" in out and "ca9a282c9e77460f8360f564131a8af5" in out
+    for stage in ("image backbone + neck", "view transform", "voxelize + VFE", "sparse encoder", "fuser",
+                  "BEV decoder (SECOND + FPN)", "head", "decode"):
+        assert stage in out, stage
+    det = json.loads((tmp_path / "detections.json").read_text())
     assert len(det["boxes"]) == len(det["scores"]) == len(det["labels"]) > 0 and len(det["boxes"][0]) == 9
+    assert det["random_weights"] and det["stage_ms"]["sparse encoder"] > 0
+    assert Image.open(tmp_path / "bev.png").size[0] > 500 and Image.open(tmp_path / "cameras.png").size == (3 * 176, 2 * 64 + 22)
+    # An info file named on the command line (here the bundled one, by path) works the same way.
+    assert cli.main(["infer", str(sample.INFO_FILE), "--data-root", str(sample.SAMPLE_DIR), "--preset", "attbev-tiny"]) == 0
 
 
 def test_cli_bench_train_smoke(capsys):

@@ -17,8 +17,10 @@ calibration ``lidar2image``, ``camera_intrinsics``, ``camera2lidar``, ``img_aug_
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -177,26 +179,63 @@ class BEVFusion(nn.Module):
             voxel_size=cfg.voxel_size[:2], pc_range=pcr[:2],
         )
 
-    def extract_feat(self, batch: dict) -> Tensor:
+    def extract_feat(self, batch: dict, timer: StageTimer | None = None) -> Tensor:
+        stage = timer or _untimed
         images = batch["images"]
         b, n = images.shape[:2]
-        cam = self.img_neck(self.img_backbone(images.flatten(0, 1)))[0]
-        cam = cam.view(b, n, *cam.shape[1:])
-        cam_bev = self.view_transform(
-            cam, batch["points"], batch["lidar2image"], batch["camera_intrinsics"], batch["camera2lidar"],
-            batch["img_aug_matrix"], batch["lidar_aug_matrix"],
-        )
-        feats, coords = self.pts_voxel_encoder(batch["points"])
-        lidar_bev = self.pts_middle_encoder(feats, coords, len(batch["points"]))
-        fused = self.fusion_layer([cam_bev, lidar_bev])
-        return self.pts_neck(self.pts_backbone(fused))
+        with stage("image backbone + neck"):
+            cam = self.img_neck(self.img_backbone(images.flatten(0, 1)))[0]
+            cam = cam.view(b, n, *cam.shape[1:])
+        with stage("view transform"):
+            cam_bev = self.view_transform(
+                cam, batch["points"], batch["lidar2image"], batch["camera_intrinsics"], batch["camera2lidar"],
+                batch["img_aug_matrix"], batch["lidar_aug_matrix"],
+            )
+        with stage("voxelize + VFE"):
+            feats, coords = self.pts_voxel_encoder(batch["points"])
+        with stage("sparse encoder"):
+            lidar_bev = self.pts_middle_encoder(feats, coords, len(batch["points"]))
+        with stage("fuser"):
+            fused = self.fusion_layer([cam_bev, lidar_bev])
+        with stage("BEV decoder (SECOND + FPN)"):
+            return self.pts_neck(self.pts_backbone(fused))
 
-    def forward(self, batch: dict) -> dict[str, Tensor]:
-        return self.bbox_head(self.extract_feat(batch))
+    def forward(self, batch: dict, timer: StageTimer | None = None) -> dict[str, Tensor]:
+        feats = self.extract_feat(batch, timer)
+        with (timer or _untimed)("head"):
+            return self.bbox_head(feats)
 
     @torch.no_grad()
-    def predict(self, batch: dict) -> list[Detections]:
-        return self.bbox_head.decode(self(batch))
+    def predict(self, batch: dict, timer: StageTimer | None = None) -> list[Detections]:
+        """Detections per sample; with a :class:`StageTimer`, the time of each stage is recorded in it."""
+        preds = self(batch, timer)
+        with (timer or _untimed)("decode"):
+            return self.bbox_head.decode(preds)
+
+
+@contextlib.contextmanager
+def _untimed(name: str):
+    yield
+
+
+class StageTimer:
+    """Seconds per detector stage (``times``, in run order). On CUDA each stage is synchronised at both ends,
+    so its GPU work falls inside its span (this serialises the stages: use it to see where time goes)."""
+
+    def __init__(self, device) -> None:
+        self.device, self.times = torch.device(device), {}
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        self._sync()
+        t0 = time.perf_counter()
+        yield
+        self._sync()
+        self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - t0
 
 
 def _plain(value):

@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -14,6 +16,39 @@ def test_full_presets_have_the_public_checkpoint_keys():
     assert got == want  # all 582 keys and shapes
     attbev = {k: tuple(v.shape) for k, v in build_model("attbev").state_dict().items()}
     assert set(attbev) - set(want) == {k for k in attbev if k.startswith("fusion_layer.attention.")}
+
+
+def test_bevfusion_parameter_count():
+    """40.80 M learnable parameters, as the checkpoint's key shapes add up to (the spec's table says ~39.8 M, but its
+    view_transform row, 1.61 M, disagrees with its own key list, 2.61 M)."""
+    buffers = ("running_mean", "running_var", "num_batches_tracked", "relative_position_index")
+    want = sum(math.prod(shape) for key, shape in expected().items() if not key.endswith(buffers))
+    count = sum(p.numel() for p in build_model("bevfusion").parameters())
+    assert count == want and abs(count / 40.80e6 - 1) < 1e-3, (count, want)
+
+
+@pytest.mark.parametrize("preset", ["bevfusion", "attbev"])
+def test_full_presets_predict_on_cpu(preset):
+    """Full size on the real frame (hard voxelization + ConvFuser; dynamic + CBAM): 200 finite boxes."""
+    torch.manual_seed(0)
+    model = build_model(preset).eval()
+    (det,) = model.predict(sample.sample_batch(model.cfg.image_size))
+    assert det.boxes.shape == (model.cfg.num_proposals, 9) and torch.isfinite(det.boxes).all()
+    assert ((det.labels >= 0) & (det.labels < 10)).all() and ((det.scores >= 0) & (det.scores <= 1)).all()
+
+
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(0)
+    model = build_model("attbev-tiny").eval()
+    torch.save({"state_dict": model.state_dict()}, tmp_path / "ckpt.pth")
+    torch.manual_seed(1)
+    loaded = build_model("attbev-tiny").eval()
+    report = load_bevfusion_checkpoint(loaded, str(tmp_path / "ckpt.pth"))
+    assert not report.missing and not report.unexpected
+    batch = sample.sample_batch(model.cfg.image_size)
+    with torch.no_grad():
+        want, got = model(batch), loaded(batch)
+    assert all(torch.equal(want[k], got[k]) for k in want)
 
 
 @pytest.mark.parametrize("preset", ["bevfusion-tiny", "attbev-tiny"])

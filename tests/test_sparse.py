@@ -79,6 +79,27 @@ def test_kernel_map_bad_input():
         SparseTensor(torch.zeros(3, 2), coords.long(), (4, 4, 4), 1)
 
 
+def test_sparse_tensor_and_conv_bad_input():
+    idx = torch.tensor([[0, 1, 2, 3], [1, 0, 0, 0]], dtype=torch.int32)
+    feats = torch.zeros(2, 3)
+    SparseTensor(feats, idx, (4, 4, 4), 2)  # valid
+    for bad, match in (([[0, 4, 2, 3], [1, 0, 0, 0]], "x must lie in \\[0, 4\\)"), ([[0, 1, 2, 3], [-1, 0, 0, 0]], "batch id"),
+                       ([[0, 1, 2, 3], [2, 0, 0, 0]], "batch id must lie in \\[0, 2\\)"),
+                       ([[0, 1, 2, 3], [0, 1, 2, 3]], "1 sites appear more than once")):
+        with pytest.raises(ValueError, match=match):
+            SparseTensor(feats, torch.tensor(bad, dtype=torch.int32), (4, 4, 4), 2)
+    with pytest.raises(ValueError, match="SubMConv3d: features must have 5 channels, got 3"):
+        SubMConv3d(5, 2, 3)(SparseTensor(feats, idx, (4, 4, 4), 2))
+
+
+def test_empty_input_flows_through_the_encoder(device):
+    enc = BEVFusionSparseEncoder(in_channels=4, sparse_shape=(16, 16, 41), base_channels=4, output_channels=6,
+                                 encoder_channels=((4, 4, 8), (8, 8, 8), (8, 8, 8), (8, 8))).to(device).eval()
+    with torch.no_grad():
+        bev = enc(torch.zeros(0, 4, device=device), torch.zeros(0, 4, dtype=torch.int32, device=device), 2)
+    assert bev.shape == (2, 12, 2, 2) and not bev.any()
+
+
 def test_opcheck(device):
     x = random_sparse(device)
     torch.library.opcheck(torch.ops.attbev.sparse_kernel_map, (x.indices, x.indices, x.spatial_shape, [3, 3, 3], [1, 1, 1], [1, 1, 1]))

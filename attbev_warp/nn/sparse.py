@@ -18,9 +18,14 @@ from attbev_warp.ops import sparse as sparse_ops
 
 class SparseTensor:
     """Active sites of a [B, C, X, Y, Z] grid: ``features [M, C]``, ``indices int32 [M, 4]`` as (b, x, y, z),
-    distinct rows. ``indice_dict`` caches kernel maps per ``indice_key`` across layers."""
+    distinct rows. ``indice_dict`` caches kernel maps per ``indice_key`` across layers.
 
-    def __init__(self, features: Tensor, indices: Tensor, spatial_shape: Sequence[int], batch_size: int, indice_dict=None):
+    ``check`` (on for tensors users build; layers skip it for the tensors they make) validates the indices:
+    batch ids in [0, batch_size), coordinates inside spatial_shape, no site twice (one host sync and a sort).
+    """
+
+    def __init__(self, features: Tensor, indices: Tensor, spatial_shape: Sequence[int], batch_size: int, indice_dict=None,
+                 check: bool = True):
         if features.dim() != 2 or indices.shape != (features.shape[0], 4) or indices.dtype != torch.int32:
             raise ValueError(
                 f"features must be [M, C] and indices int32 [M, 4]; got {tuple(features.shape)} and "
@@ -29,9 +34,24 @@ class SparseTensor:
         self.features, self.indices = features, indices
         self.spatial_shape, self.batch_size = [int(s) for s in spatial_shape], int(batch_size)
         self.indice_dict = {} if indice_dict is None else indice_dict
+        if check and indices.shape[0]:
+            self._check_indices()
+
+    def _check_indices(self) -> None:
+        lo, hi = torch.stack([self.indices.amin(0), self.indices.amax(0)]).tolist()
+        limits = [self.batch_size, *self.spatial_shape]
+        for axis, name in enumerate(("batch id", "x", "y", "z")):
+            if lo[axis] < 0 or hi[axis] >= limits[axis]:
+                raise ValueError(f"indices: {name} must lie in [0, {limits[axis]}), got [{lo[axis]}, {hi[axis]}] "
+                                 f"(spatial_shape {self.spatial_shape}, batch_size {self.batch_size})")
+        i = self.indices.long()
+        x, y, z = self.spatial_shape
+        distinct = torch.unique(((i[:, 0] * x + i[:, 1]) * y + i[:, 2]) * z + i[:, 3]).numel()
+        if distinct != self.indices.shape[0]:
+            raise ValueError(f"indices: {self.indices.shape[0] - distinct} sites appear more than once (rows must be distinct)")
 
     def replace_feature(self, features: Tensor) -> "SparseTensor":
-        return SparseTensor(features, self.indices, self.spatial_shape, self.batch_size, self.indice_dict)
+        return SparseTensor(features, self.indices, self.spatial_shape, self.batch_size, self.indice_dict, check=False)
 
     def dense(self) -> Tensor:
         """[B, C, X, Y, Z] with inactive sites exactly 0."""
@@ -73,11 +93,13 @@ class _SparseConv(nn.Module):
         return out_coords, out_shape, kmap
 
     def forward(self, x: SparseTensor) -> SparseTensor:
+        if x.features.shape[1] != self.in_channels:
+            raise ValueError(f"{type(self).__name__}: features must have {self.in_channels} channels, got {x.features.shape[1]}")
         out_coords, out_shape, kmap = self._sites(x)
         out = sparse_ops.sparse_conv(x.features, self.weight.reshape(self.out_channels, -1, self.in_channels), kmap)
         if self.bias is not None:
             out = out + self.bias.to(out.dtype)
-        return SparseTensor(out, out_coords, out_shape, x.batch_size, x.indice_dict)
+        return SparseTensor(out, out_coords, out_shape, x.batch_size, x.indice_dict, check=False)
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, stride={self.stride}, "

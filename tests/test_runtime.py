@@ -5,6 +5,7 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
 import torch
 
 from attbev_warp import cli, ops
@@ -146,3 +147,16 @@ def test_cli_train_smoke_and_resume(tmp_path, capsys):
     assert cli.main(args[:3] + ["--steps", "3"] + args[5:] + ["--resume"]) == 0
     out = capsys.readouterr().out
     assert "resumed from" in out and "at step 2" in out and "step 3/3" in out
+
+
+def test_recorded_launch_rejects_another_dtype():
+    """A recorded launch swaps raw pointers: a tensor of another dtype would be read as the recorded one."""
+    from attbev_warp.kernels import cbam as K
+    from attbev_warp.ops import _warp
+
+    x, cs, ss, out = torch.ones(8), torch.ones(2), torch.ones(4), torch.empty(8)
+    kernel = K.CBAM_APPLY_FORWARD[_warp.wp_dtype(torch.float32)]
+    _warp.launch(kernel, 8, [x, cs, ss, 2, 4], [out], x)
+    assert torch.equal(out, x)
+    with pytest.raises(TypeError, match="tensor arguments must be"):
+        _warp.launch(kernel, 8, [x.double(), cs, ss, 2, 4], [out], x)

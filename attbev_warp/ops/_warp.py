@@ -107,23 +107,30 @@ def launch(kernel, dim, inputs, outputs, like: torch.Tensor) -> None:
 
     The first launch of a kernel on a device goes through ``wp.launch`` (which
     checks every argument's type) and is recorded; later ones only swap the
-    arguments and launch dimensions of that record (2-core CPU: 12.5 us against
-    15.0 us for ``wp.launch`` with the same descriptors, 4 arrays). Arrays go in as
-    descriptors, unconverted, so their dtypes must be the kernel's, as on the first call.
+    arguments and launch dimensions of that record (2-core CPU: 12.5 us against 15.0 us for ``wp.launch`` with the same
+    descriptors, 4 arrays). Arrays go in as descriptors, unconverted, so a later
+    call must pass the tensor dtypes of the first: a different one raises
+    TypeError (read as the recorded dtype, it would be garbage or misaligned).
     """
     if (dim if isinstance(dim, int) else math.prod(dim)) == 0:
         return
     dev = device(like)
-    args = [arg(a) if isinstance(a, torch.Tensor) else a for a in (*inputs, *outputs)]
+    values = (*inputs, *outputs)
+    dtypes = tuple(a.dtype for a in values if isinstance(a, torch.Tensor))
+    args = [arg(a) if isinstance(a, torch.Tensor) else a for a in values]
     cache = _recorded.__dict__.setdefault("launches", {})
     key = (kernel, dev.alias)
-    cmd = cache.get(key)
-    if cmd is None:
+    entry = cache.get(key)
+    if entry is None:
         cmd = wp.launch(
             kernel, dim=dim, inputs=args[: len(inputs)], outputs=args[len(inputs) :], device=dev, record_cmd=True
         )
-        cache[key] = cmd
+        cache[key] = (cmd, dtypes)
     else:
+        cmd, recorded = entry
+        if dtypes != recorded:
+            raise TypeError(f"kernel {kernel.key}: tensor arguments must be {[str(d) for d in recorded]}, got "
+                            f"{[str(d) for d in dtypes]}")
         cmd.set_dim(dim)
         for i, a in enumerate(args):
             if isinstance(a, ctypes.Structure):

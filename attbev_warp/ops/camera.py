@@ -326,18 +326,6 @@ def _runs(sorted_keys: Tensor, count: int, like: Tensor) -> tuple[Tensor, Tensor
     return starts, ends - starts, sorted_keys[:count][starts.long()]
 
 
-def _sorted_by(keys: Tensor, end_bit: int) -> tuple[Tensor, Tensor]:
-    """(sorted keys [2K] with scratch, order int32 [K]): a stable Warp radix sort of int32 keys [K]."""
-    k = keys.shape[0]
-    sort_keys = torch.empty(2 * k, dtype=torch.int32, device=keys.device)
-    order = torch.empty(2 * k, dtype=torch.int32, device=keys.device)
-    sort_keys[:k] = keys
-    order[:k] = torch.arange(k, dtype=torch.int32, device=keys.device)
-    with _warp.stream_scope(keys):
-        _warp.radix_sort_pairs(sort_keys, order, k, max(end_bit, 1))
-    return sort_keys, order[:k]
-
-
 def pixel_groups(ranks_depth: Tensor, ranks_feat: Tensor, ranks_bev: Tensor, pixels: int) -> tuple[Tensor, ...]:
     """The points of any bev_pool ranks regrouped by pixel (stable), as :attr:`BEVPoolPlan.pixel_groups`."""
     order = torch.sort(ranks_feat, stable=True).indices
@@ -368,11 +356,14 @@ def _bev_pool_plan_op(
         )
         _warp.scan(kept, kept_rank, inclusive=True)
         k = int(kept_rank[total - 1]) if total else 0  # host sync: the number of kept points
-        cells = torch.empty(k, **i32)
+        sorted_cells = torch.empty(2 * k, **i32)  # compacted, then sorted in place (2k: the radix sort's scratch half)
+        order = torch.empty(2 * k, **i32)
         depth_idx = torch.empty(k, **i32)
         feat_idx = torch.empty(k, **i32)
-        _warp.launch(K.compact_frustum_points, total, [cell, kept, kept_rank, d, pixels], [cells, depth_idx, feat_idx], geometry)
-        sorted_cells, order = _sorted_by(cells, (b * gz * gx * gy - 1).bit_length())
+        _warp.launch(K.compact_frustum_points, total, [cell, kept, kept_rank, d, pixels], [sorted_cells, depth_idx, feat_idx],
+                     geometry)
+        order[:k] = torch.arange(k, **i32)
+        _warp.radix_sort_pairs(sorted_cells, order, k, max((b * gz * gx * gy - 1).bit_length(), 1))
         ranks_depth = torch.empty(k, **i32)
         ranks_feat = torch.empty(k, **i32)
         _warp.launch(K.gather_by_order, k, [order, depth_idx], [ranks_depth], geometry)

@@ -301,6 +301,12 @@ def bev_pool_backward_feats(
     grad_feats[q * channels + c] = acc
 
 
+@wp.func
+def pixel_base(q: int, depth_bins: int, pixels: int) -> int:
+    """Frustum index of depth bin 0 of (camera, pixel) q in a [cams, D, pixels] frustum; bin d is + d * pixels."""
+    return (q / pixels) * depth_bins * pixels + q % pixels
+
+
 @wp.kernel
 def count_pixel_points(
     kept: wp.array[wp.int32],
@@ -311,7 +317,7 @@ def count_pixel_points(
 ):
     """Kept frustum points of each (camera, pixel) q, over its depth bins."""
     q = wp.tid()
-    base = (q / pixels) * depth_bins * pixels + q % pixels
+    base = pixel_base(q, depth_bins, pixels)
     n = int(0)
     for d in range(depth_bins):
         n += kept[base + d * pixels]
@@ -331,7 +337,7 @@ def group_by_pixel(
 ):
     """Pixel q's kept points, in depth order, at [starts[q], starts[q] + count): no sort needed."""
     q = wp.tid()
-    base = (q / pixels) * depth_bins * pixels + q % pixels
+    base = pixel_base(q, depth_bins, pixels)
     t = starts[q]
     for d in range(depth_bins):
         i = base + d * pixels

@@ -145,13 +145,12 @@ def load_augmented_camera_image(
     """
     from PIL import Image
 
-    from attbev_warp.data.infos import IMAGE_MEAN, IMAGE_STD
+    from attbev_warp.data.infos import normalise
 
     img = Image.open(path).convert("RGB")
     params = sample_image_aug(rng, img.size, tuple(image_size), **aug)
     img, matrix = apply_image_aug(img, params)
-    pixels = ((np.asarray(img, dtype=np.float32) - IMAGE_MEAN) / IMAGE_STD).astype(np.float32)
-    return pixels.transpose(2, 0, 1), matrix
+    return normalise(img), matrix
 
 
 # --------------------------------------------------------------------------------------------------

@@ -83,8 +83,12 @@ def load_camera_image(path: str | Path, image_size) -> tuple[np.ndarray, list[li
     img = Image.open(path).convert("RGB")
     scale, x0, y0 = test_time_image_aug(img.width, img.height, image_size)
     img = img.resize((round(img.width * scale), round(img.height * scale)), Image.BICUBIC).crop((x0, y0, x0 + w, y0 + h))
-    pixels = ((np.asarray(img, dtype=np.float32) - IMAGE_MEAN) / IMAGE_STD).astype(np.float32)
-    return pixels.transpose(2, 0, 1), [[scale, 0, 0, -x0], [0, scale, 0, -y0], [0, 0, 1, 0], [0, 0, 0, 1]]
+    return normalise(img), [[scale, 0, 0, -x0], [0, scale, 0, -y0], [0, 0, 1, 0], [0, 0, 0, 1]]
+
+
+def normalise(img) -> np.ndarray:
+    """An RGB PIL image as BEVFusion's network input: float32 [3, H, W], (pixel - IMAGE_MEAN) / IMAGE_STD."""
+    return ((np.asarray(img, dtype=np.float32) - IMAGE_MEAN) / IMAGE_STD).astype(np.float32).transpose(2, 0, 1)
 
 
 POINT_CLOUD_RANGE = (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0)  # BEVFusion's: the training range filters

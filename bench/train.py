@@ -19,7 +19,7 @@ from attbev_warp.data import sample
 from attbev_warp.data.infos import InfoPklDataset, collate
 from attbev_warp.models import build_model
 from attbev_warp.train.losses import head_loss
-from attbev_warp.train.trainer import TrainSamples, to_device
+from attbev_warp.train.trainer import TrainSamples
 
 
 class Repeated:
@@ -56,7 +56,7 @@ def step_time(preset: str, batch: int, amp: str, device: torch.device, iters: in
     model = build_model(preset).to(device).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=2e-4, weight_decay=0.01)
     data = InfoPklDataset(sample.INFO_FILE, sample.SAMPLE_DIR, model.cfg.image_size)
-    inputs = to_device(collate([data[0]] * batch), device)
+    inputs = collate([data[0]] * batch, device)
     dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
     scaler = torch.amp.GradScaler(enabled=amp == "fp16" and device.type == "cuda")
 

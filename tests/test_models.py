@@ -176,3 +176,32 @@ def test_full_attbev_predicts_on_cuda():
     (det,) = model.predict(sample.sample_batch(model.cfg.image_size, device="cuda"))
     assert det.boxes.is_cuda and det.boxes.shape[1] == 9 and 0 < det.boxes.shape[0] <= model.cfg.num_proposals
     assert torch.isfinite(det.boxes).all() and ((det.scores >= 0) & (det.scores <= 1)).all()
+
+
+@pytest.mark.parametrize("preset", ["bevfusion-tiny", "attbev-tiny"])
+def test_detector_on_reference_ops_matches_warp_ops(preset, device, monkeypatch):
+    """``ops.reference_ops()`` runs the whole detector on the pure-torch references (no Warp launch at all) and
+    gives the Warp model's BEV features and dense heatmap: the side-by-side `attbev bench model` relies on it."""
+    from attbev_warp import ops
+    from attbev_warp.ops import _warp
+
+    torch.manual_seed(0)
+    model = build_model(preset).eval().to(device)
+    batch = sample.sample_batch(model.cfg.image_size, device=device)
+    with torch.no_grad():
+        want = model.extract_feat(batch)
+        want_heat = model.bbox_head(want)["dense_heatmap"]
+
+        def no_warp(*args, **kwargs):
+            raise AssertionError("a Warp kernel ran inside reference_ops()")
+
+        for name in ("launch", "radix_sort_pairs", "scan"):
+            monkeypatch.setattr(_warp, name, no_warp)
+        model.view_transform._plan = None
+        with ops.reference_ops():
+            assert ops.reference_enabled()
+            got = model.extract_feat(batch)
+            got_heat = model.bbox_head(got)["dense_heatmap"]
+    assert not ops.reference_enabled()
+    torch.testing.assert_close(got, want, rtol=1e-3, atol=1e-3)
+    torch.testing.assert_close(got_heat, want_heat, rtol=1e-3, atol=1e-3)

@@ -141,3 +141,19 @@ def test_sparse_conv_op_gradcheck_determinism_and_opcheck(device, block_bytes, m
 def test_transpose_kernel_map():
     kmap = torch.tensor([[0, -1, 2], [2, 0, -1]], dtype=torch.int32)  # [offset, output] -> input
     assert sparse_ops.transpose_kernel_map(kmap, 3).tolist() == [[0, -1, 2], [1, -1, 0]]  # [offset, input] -> output
+
+
+@pytest.mark.parametrize("shape, kernel, stride, padding", [
+    ((9, 7, 6), 3, 1, 1), ((9, 7, 6), (3, 2, 1), (2, 1, 2), (1, 0, 1)), ((11, 9, 7), (1, 1, 3), (1, 1, 2), 0),
+])
+def test_index_maps_match_their_references(device, shape, kernel, stride, padding):
+    x = random_sparse(device, shape=shape, seed=3)
+    out, out_shape = sparse_ops.output_sites(x.indices, shape, kernel, stride, padding)
+    ref, ref_shape = sparse_ops.output_sites_reference(x.indices, shape, kernel, stride, padding)
+    assert out_shape == ref_shape and torch.equal(out, ref)
+    for sites in (out, x.indices[: x.indices.shape[0] // 2]):
+        kmap = sparse_ops.kernel_map(x.indices, shape, sites, kernel, stride, padding)
+        assert torch.equal(kmap, sparse_ops.kernel_map_reference(x.indices, shape, sites, kernel, stride, padding))
+    none = x.indices[:0]
+    assert torch.equal(sparse_ops.kernel_map_reference(none, shape, out, kernel, stride, padding),
+                       sparse_ops.kernel_map(none, shape, out, kernel, stride, padding))

@@ -131,5 +131,10 @@ class DepthLSSTransform(nn.Module):
         x = self.depthnet(torch.cat([d, img_feats.view(b * n, c, fh, fw)], dim=1))
         depth = x[:, : self.depth_bins].softmax(dim=1).view(b, n, self.depth_bins, fh, fw)
         context = x[:, self.depth_bins : self.depth_bins + self.out_channels].view(b, n, self.out_channels, fh, fw)
+        if ops.reference_enabled():  # the materialised lift + index_add that BEVFusion's design replaces
+            geometry = ops.frustum_geometry(camera2lidar, camera_intrinsics, img_aug_matrix, lidar_aug_matrix,
+                                            self.image_size, self.feature_size, self.dbound)
+            bev = ops.bev_pool_reference(depth, context, geometry, *self.bounds, exact_bevfusion=self.exact_bevfusion_index)
+            return self.downsample(bev)
         plan = self.plan(camera2lidar, camera_intrinsics, img_aug_matrix, lidar_aug_matrix)
         return self.downsample(ops.bev_pool(depth, context, plan))

@@ -1,4 +1,9 @@
-"""Warp kernels as torch ops (``torch.ops.attbev.*``), each with a pure-torch ``*_reference``."""
+"""Warp kernels as torch ops (``torch.ops.attbev.*``), each with a pure-torch ``*_reference``.
+
+``with reference_ops(): ...`` routes every public op to its reference (whole-model comparisons).
+"""
+
+from attbev_warp.ops._mode import reference as reference_enabled, reference_ops
 
 from attbev_warp.ops.camera import (
     BEVPoolPlan,
@@ -33,6 +38,8 @@ from attbev_warp.ops.voxelize import (
 )
 
 __all__ = [
+    "reference_enabled",
+    "reference_ops",
     "BEVPoolPlan",
     "ChannelPool",
     "bev_pool",

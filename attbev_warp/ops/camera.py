@@ -26,7 +26,7 @@ import warp as wp
 from torch import Tensor
 
 from attbev_warp.kernels import frustum as K
-from attbev_warp.ops import _checks, _warp
+from attbev_warp.ops import _checks, _mode, _warp
 
 _NATIVE = (torch.float32, torch.float64)
 
@@ -75,6 +75,8 @@ def frustum_geometry(
         linspace(0, H-1, fH)[i]) at depth d: undo the image augmentation, unproject with K,
         camera -> LiDAR, LiDAR augmentation. Matrices are combined in float32.
     """
+    if _mode.reference():
+        return frustum_geometry_reference(cam2lidar, camera_intrinsics, img_aug, lidar_aug, image_size, feature_size, dbound)
     b, n = _check_rig(cam2lidar, camera_intrinsics, img_aug, lidar_aug)
     us, vs, ds = frustum_values(image_size, feature_size, dbound, cam2lidar.device)
     undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans = _frustum_transforms(
@@ -583,6 +585,8 @@ def points_to_depth(
         (int(row), int(col)). BEVFusion lets the last write win (nondeterministic on CUDA);
         the nearest is what a depth image should hold and is deterministic.
     """
+    if _mode.reference():
+        return points_to_depth_reference(points, lidar2image, img_aug, lidar_aug, image_size)
     if isinstance(points, Tensor) or not isinstance(points, Sequence):
         raise TypeError("points must be a sequence of B tensors [N_i, >= 3]")
     _checks.tensor("lidar2image", lidar2image, ndim=4, dtypes=_checks.FLOAT_DTYPES)

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from attbev_warp.kernels import cbam as K
-from attbev_warp.ops import _checks, _warp
+from attbev_warp.ops import _checks, _mode, _warp
 
 THREADS = 1 << 18  # threads a first reduction pass aims for (an H100 keeps 270k resident)
 MAX_LANES = 1024  # partials per row in the first pass of an H*W reduction
@@ -75,6 +75,8 @@ def _sum_rows(part: Tensor, like: Tensor) -> Tensor:
 
 def channel_pool(x: Tensor) -> ChannelPool:
     """Mean and max of x over H*W per (b, c), in one pass over x. Returns :class:`ChannelPool` in x's dtype."""
+    if _mode.reference():
+        return channel_pool_reference(x)
     _check_map(x)
     avg, mx, _ = torch.ops.attbev.channel_pool(x.contiguous())
     return ChannelPool(avg, mx)
@@ -162,6 +164,8 @@ def spatial_pool(x: Tensor, channel_scale: Optional[Tensor] = None) -> Tensor:
     channel_scale: [B, C] or None (1); the product is taken in float32 for half x. Differentiable
     in x and channel_scale. Returns x's dtype.
     """
+    if _mode.reference():
+        return spatial_pool_reference(x, channel_scale)
     _check_map(x)
     if channel_scale is not None:
         _check_scale("channel_scale", channel_scale, tuple(x.shape[:2]), x)
@@ -261,6 +265,8 @@ def cbam_apply(x: Tensor, channel_scale: Tensor, spatial_scale: Tensor) -> Tenso
     channel_scale: [B, C]; spatial_scale: [B, 1, H, W] (multiplied in float32 for half x).
     Differentiable in all three.
     """
+    if _mode.reference():
+        return cbam_apply_reference(x, channel_scale, spatial_scale)
     _check_map(x)
     b, c, h, w = x.shape
     _check_scale("channel_scale", channel_scale, (b, c), x)

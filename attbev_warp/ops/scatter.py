@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from attbev_warp.kernels import voxel as K
-from attbev_warp.ops import _checks, _warp
+from attbev_warp.ops import _checks, _mode, _warp
 
 REDUCE_MODES = {"sum": K.REDUCE_SUM, "mean": K.REDUCE_MEAN, "max": K.REDUCE_MAX}
 _NATIVE = (torch.float32, torch.float64)
@@ -39,6 +39,8 @@ def dynamic_scatter(features: Tensor, point2voxel: Tensor, num_voxels: int, redu
     sum: the voxel's gradient; max: all of it to the arg-max point, which on ties
     is the lowest point index (NaN propagates: the first NaN is the max).
     """
+    if _mode.reference():
+        return dynamic_scatter_reference(features, point2voxel, num_voxels, reduce)
     _checks.tensor("features", features, ndim=2, dtypes=_checks.FLOAT_DTYPES)
     _checks.tensor("point2voxel", point2voxel, ndim=1, dtypes=(torch.int32, torch.int64), device=features.device)
     if point2voxel.shape[0] != features.shape[0]:

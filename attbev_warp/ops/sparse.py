@@ -15,7 +15,7 @@ import warp as wp
 from torch import Tensor
 
 from attbev_warp.kernels import sparse as K
-from attbev_warp.ops import _checks, _warp
+from attbev_warp.ops import _checks, _mode, _warp
 from attbev_warp.ops.voxelize import _next_pow2, unique_keys
 
 
@@ -46,6 +46,8 @@ def output_sites(coords: Tensor, spatial_shape: Sequence[int], kernel_size, stri
 
     Returns ``(out_coords int32 [M_out, 4] sorted by (b, x, y, z), out_shape)``.
     """
+    if _mode.reference():
+        return output_sites_reference(coords, spatial_shape, kernel_size, stride, padding)
     _check_coords(coords)
     out_shape = conv_output_shape(spatial_shape, kernel_size, stride, padding)
     k, s, p = _triple("kernel_size", kernel_size, 1), _triple("stride", stride, 1), _triple("padding", padding, 0)
@@ -78,6 +80,8 @@ def kernel_map(
     in_coords: Tensor, in_shape: Sequence[int], out_coords: Tensor, kernel_size, stride=1, padding=0
 ) -> Tensor:
     """int32 [K, M_out]: input site of each (offset, output site), -1 where none is active (see module doc)."""
+    if _mode.reference():
+        return kernel_map_reference(in_coords, in_shape, out_coords, kernel_size, stride, padding)
     _check_coords(in_coords)
     _check_coords(out_coords)
     if out_coords.device != in_coords.device:
@@ -111,6 +115,49 @@ def _kernel_map_op(
 @_kernel_map_op.register_fake
 def _(in_coords, out_coords, in_shape, kernel, stride, padding):
     return in_coords.new_empty((kernel[0] * kernel[1] * kernel[2], out_coords.shape[0]))
+
+
+def _offsets(kernel: List[int], device) -> Tensor:
+    """[K, 3] kernel offsets in conv3d's tap order (kx slowest, kz fastest)."""
+    axes = [torch.arange(k, device=device) for k in kernel]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+
+
+def _site_keys(b: Tensor, xyz: Tensor, shape: Sequence[int]) -> Tensor:
+    """int64 (b, x, y, z) keys of sites of a grid of ``shape`` (xyz [..., 3])."""
+    x, y, z = shape
+    return ((b * x + xyz[..., 0]) * y + xyz[..., 1]) * z + xyz[..., 2]
+
+
+def output_sites_reference(coords: Tensor, spatial_shape: Sequence[int], kernel_size, stride, padding) -> tuple[Tensor, List[int]]:
+    """Pure-torch :func:`output_sites`: o reaches i through offset k when o * s - p + k = i. For tests and benchmarks."""
+    out_shape = conv_output_shape(spatial_shape, kernel_size, stride, padding)
+    k, s, p = _triple("kernel_size", kernel_size, 1), _triple("stride", stride, 1), _triple("padding", padding, 0)
+    c = coords.long()
+    s_, p_ = c.new_tensor(s), c.new_tensor(p)
+    t = c[:, None, 1:] + p_ - _offsets(k, c.device)  # [M, K, 3] = o * s
+    o = torch.div(t, s_, rounding_mode="floor")
+    valid = ((t % s_ == 0) & (o >= 0) & (o < c.new_tensor(out_shape))).all(-1)
+    keys = torch.unique(_site_keys(c[:, None, 0].expand(-1, t.shape[1]), o, out_shape)[valid])
+    x, y, z = out_shape
+    out = torch.stack([keys // (x * y * z), keys // (y * z) % x, keys // z % y, keys % z], dim=1)
+    return out.int(), out_shape
+
+
+def kernel_map_reference(in_coords: Tensor, in_shape: Sequence[int], out_coords: Tensor, kernel_size, stride=1,
+                         padding=0) -> Tensor:
+    """Pure-torch :func:`kernel_map` (sorted keys + ``searchsorted`` instead of a hash). For tests and benchmarks."""
+    k, s, p = _triple("kernel_size", kernel_size, 1), _triple("stride", stride, 1), _triple("padding", padding, 0)
+    ci, co = in_coords.long(), out_coords.long()
+    keys, order = _site_keys(ci[:, 0], ci[:, 1:], in_shape).sort()
+    q = co[:, None, 1:] * co.new_tensor(s) - co.new_tensor(p) + _offsets(k, co.device)  # [M_out, K, 3]
+    inside = ((q >= 0) & (q < co.new_tensor(list(in_shape)))).all(-1)
+    qk = _site_keys(co[:, None, 0].expand(-1, q.shape[1]), q, in_shape)
+    if keys.numel() == 0:
+        return torch.full((q.shape[1], co.shape[0]), -1, dtype=torch.int32, device=co.device)
+    pos = torch.searchsorted(keys, qk).clamp(max=keys.numel() - 1)
+    found = inside & (keys[pos] == qk)
+    return torch.where(found, order[pos], -1).T.contiguous().int()
 
 
 def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor) -> Tensor:

@@ -24,7 +24,7 @@ import warp as wp
 from torch import Tensor
 
 from attbev_warp.kernels import voxel as K
-from attbev_warp.ops import _checks, _warp
+from attbev_warp.ops import _checks, _mode, _warp
 
 
 class Voxels(NamedTuple):
@@ -161,6 +161,8 @@ def voxelize(
         TypeError/ValueError on a bad shape, dtype, device or geometry, a negative
         batch index, or a grid x batch too large to pack into int64 keys.
     """
+    if _mode.reference():  # sorted by (b, x, y, z) whatever `ordered` says
+        return voxelize_reference(points, voxel_size, point_cloud_range, batch_index)
     _checks.points("points", points)  # the geometry is checked by the op itself (it needs the grid)
     if batch_index is not None:
         _checks.tensor("batch_index", batch_index, ndim=1, dtypes=_checks.INT_DTYPES, device=points.device)
@@ -339,6 +341,8 @@ def hard_voxelize(
         :class:`HardVoxels` ``(voxels [M, max_points, C] zero-padded, coords int32
         [M, 3] as (x, y, z), num_points int32 [M])``, M <= max_voxels.
     """
+    if _mode.reference():
+        return hard_voxelize_reference(points, voxel_size, point_cloud_range, max_points, max_voxels)
     _checks.points("points", points)  # the geometry is checked by the op itself (it needs the grid)
     _checks.positive_int("max_points", max_points)
     _checks.positive_int("max_voxels", max_voxels)

@@ -60,6 +60,12 @@ def _model(args: argparse.Namespace, what: str):
     return model
 
 
+def _bench_model(args: argparse.Namespace) -> int:
+    from attbev_warp.bench import model
+
+    return model.main(args)
+
+
 def _bench_train(args: argparse.Namespace) -> int:
     from attbev_warp.bench import train
 
@@ -235,6 +241,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, nargs="+", default=[0, 2])
     p.add_argument("--iters", type=int, default=5)
     p.set_defaults(func=_bench_train)
+    p = bench.add_parser("model", help="end-to-end detector latency per stage and peak memory, Warp vs reference ops")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--preset", default="attbev")
+    p.add_argument("--amp", nargs="+", default=["none"], choices=["none", "bf16", "fp16"])
+    p.add_argument("--ops", nargs="+", default=["warp"], choices=["warp", "reference"],
+                   help="warp (ours) and/or reference (the same model on the pure-torch reference ops)")
+    p.add_argument("--sweeps", type=int, default=10, help="the bundled cloud replicated into this many sweeps")
+    p.add_argument("--iters", type=int, default=0, help="timed calls (default 20 on CUDA, 2 on CPU)")
+    p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+    p.set_defaults(func=_bench_model)
 
     def model_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--preset", default="attbev", help="attbev (default), bevfusion, attbev-tiny, bevfusion-tiny")

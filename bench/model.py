@@ -1,42 +1,118 @@
-"""Per-stage timing of the full detector on the bundled real frame (voxelization included), random weights."""
+"""End-to-end detector latency, per stage, with peak memory: ``attbev bench model``.
+
+    attbev bench model [--device cuda] [--preset attbev] [--amp none bf16] [--ops warp reference]
+                       [--sweeps 10] [--iters 20]
+
+Input: the bundled real frame (6 cameras, B = 1) with its cloud replicated into ``--sweeps`` sweeps
+(10 sweeps = 346,880 points, :func:`attbev_warp.testing.sweeps_cloud`), random weights (timing does not
+depend on them). The batch waits in pinned host memory and every timed call uploads it, then runs
+``model.predict`` (depth map, voxelization, both branches, fuser, decoder, head and decode): latency =
+upload + predict, synchronised, median of ``--iters`` after warm-up. The bev_pool plan is built on the
+first call and reused, as for a fixed rig. ``--ops reference`` runs the same model on the pure-torch
+reference ops (:func:`attbev_warp.ops.reference_ops`: torch.unique voxelization, the materialised lift
++ index_add, torch kernel maps). Peak memory = ``torch.cuda.max_memory_allocated`` over one call
+(weights included). The stage split comes from a separate pass with :class:`StageTimer`, which
+synchronises around every stage.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import json
+import statistics
+import time
+
 import torch
 
-from attbev_warp.bench.harness import Case
+from attbev_warp import ops
 from attbev_warp.data import sample
-from attbev_warp.models import build_model
+from attbev_warp.models import StageTimer, build_model
+from attbev_warp.testing import sweeps_cloud
+from attbev_warp.train.trainer import to_device
+
+DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
-def cases(device: torch.device, preset: str = "attbev") -> list[Case]:
+def host_batch(image_size, sweeps: int, pin: bool) -> dict:
+    """The bundled frame as a B = 1 batch on the host, its cloud replicated into ``sweeps`` sweeps."""
+    batch = sample.sample_batch(image_size)
+    batch["points"] = [sweeps_cloud(sweeps)]
+    if pin:
+        batch = {k: (v.pin_memory() if isinstance(v, torch.Tensor) else [t.pin_memory() for t in v]
+                     if isinstance(v, list) and v and isinstance(v[0], torch.Tensor) else v) for k, v in batch.items()}
+    return batch
+
+
+def run(model, batch: dict, device: torch.device, amp: str, reference: bool, iters: int, warmup: int = 3) -> dict:
+    """Latency (ms, median), peak memory (MB; nan on CPU) and the stage split (ms) of upload + predict."""
+    dtype = DTYPES[amp]
+
+    def call(timer=None):
+        with (ops.reference_ops() if reference else contextlib.nullcontext()), \
+                torch.autocast(device.type, dtype=dtype, enabled=dtype is not None):
+            if timer is None:
+                return model.predict(to_device(batch, device))
+            with timer("upload"):
+                on_device = to_device(batch, device)
+            return model.predict(on_device, timer)
+
+    def sync():
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
+    for _ in range(warmup):
+        call()
+    sync()
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        call()
+        sync()
+        times.append((time.perf_counter() - t0) * 1e3)
+    peak = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else float("nan")
+    stages: dict[str, list[float]] = {}
+    for _ in range(max(1, min(iters, 5))):
+        timer = StageTimer(device)
+        call(timer)
+        for name, seconds in timer.times.items():
+            stages.setdefault(name, []).append(seconds * 1e3)
+    return {"ms": statistics.median(times), "peak_mb": peak,
+            "stages_ms": {k: statistics.median(v) for k, v in stages.items()}}
+
+
+def main(args) -> int:
+    device = torch.device(args.device)
     torch.manual_seed(0)
-    model = build_model(preset).eval().to(device)
-    batch = sample.sample_batch(model.cfg.image_size, device)
-    images, points = batch["images"], batch["points"]
-    calib = [batch[k] for k in ("lidar2image", "camera_intrinsics", "camera2lidar", "img_aug_matrix", "lidar_aug_matrix")]
-    with torch.no_grad():
-        cam = model.img_neck(model.img_backbone(images.flatten(0, 1)))[0]
-        cam = cam.view(1, 6, *cam.shape[1:])
-        cam_bev = model.view_transform(cam, points, *calib)
-        feats, coords = model.pts_voxel_encoder(points)
-        lidar_bev = model.pts_middle_encoder(feats, coords, 1)
-        fused = model.fusion_layer([cam_bev, lidar_bev])
-        neck = model.pts_neck(model.pts_backbone(fused))
-
-    def stage(fn):
-        def run():
-            with torch.no_grad():
-                fn()
-        return run
-
-    return [
-        Case(f"{preset}: voxelize + VFE", f"{points[0].shape[0] // 1000}k pts", stage(lambda: model.pts_voxel_encoder(points)), None),
-        Case(f"{preset}: sparse encoder", f"{coords.shape[0] // 1000}k voxels", stage(lambda: model.pts_middle_encoder(feats, coords, 1)), None),
-        Case(f"{preset}: Swin-T + FPN", "6x3x256x704", stage(lambda: model.img_neck(model.img_backbone(images.flatten(0, 1)))), None),
-        Case(f"{preset}: view transform", "6x256x32x88", stage(lambda: model.view_transform(cam, points, *calib)), None),
-        Case(f"{preset}: fuser", "80+256 -> 256, 180^2", stage(lambda: model.fusion_layer([cam_bev, lidar_bev])), None),
-        Case(f"{preset}: SECOND + FPN", "256 -> 512, 180^2", stage(lambda: model.pts_neck(model.pts_backbone(fused))), None),
-        Case(f"{preset}: head + decode", "200 queries", stage(lambda: model.bbox_head.decode(model.bbox_head(neck))), None),
-        Case(f"{preset}: whole predict", "1 frame", lambda: model.predict(batch), None),
-    ]
+    model = build_model(args.preset).eval().to(device)
+    batch = host_batch(model.cfg.image_size, args.sweeps, pin=device.type == "cuda")
+    iters = args.iters or (20 if device.type == "cuda" else 2)
+    npts = batch["points"][0].shape[0]
+    print(f"{args.preset} on {device}, B = 1, 6 cameras, {npts:,} points ({args.sweeps} sweeps), random weights "
+          f"(timing only), upload + predict, median of {iters}")
+    rows = []
+    for which in args.ops:
+        for amp in args.amp:
+            r = run(model, batch, device, amp, which == "reference", iters)
+            rows.append({"ops": which, "amp": amp, **r})
+            print(f"\n[{which} ops, amp {amp}] {r['ms']:.1f} ms, peak memory {r['peak_mb']:.0f} MB")
+            print(f"Overall fps: {1000 / r['ms']:.2f} img / s, times per image: {r['ms']:.1f} ms / img")
+    names = list(rows[0]["stages_ms"])
+    head = " | ".join(f"{r['ops']} {r['amp']}" for r in rows)
+    print(f"\n| stage (ms, StageTimer) | {head} |\n| --- |" + " ---: |" * len(rows))
+    for name in names + ["sum of stages", "latency", "peak memory MB"]:
+        if name == "sum of stages":
+            vals = [sum(r["stages_ms"].values()) for r in rows]
+        elif name == "latency":
+            vals = [r["ms"] for r in rows]
+        elif name == "peak memory MB":
+            vals = [r["peak_mb"] for r in rows]
+        else:
+            vals = [r["stages_ms"].get(name, float("nan")) for r in rows]
+        print(f"| {name} | " + " | ".join(f"{v:.1f}" for v in vals) + " |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"preset": args.preset, "device": str(device), "points": npts, "iters": iters, "rows": rows}, f,
+                      indent=1)
+    return 0

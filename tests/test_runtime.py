@@ -140,6 +140,18 @@ def test_cli_bench_train_smoke(capsys):
     assert "0 workers:" in out and "samples/s" in out and "batch 1:" in out and "ms/step" in out
 
 
+def test_cli_bench_model_smoke(tmp_path, capsys):
+    path = tmp_path / "model.json"
+    args = ["bench", "model", "--preset", "attbev-tiny", "--ops", "warp", "reference", "--sweeps", "2", "--iters", "1",
+            "--json", str(path)]
+    assert cli.main(args) == 0
+    out = capsys.readouterr().out
+    assert out.count("Overall fps: ") == 2 and "ms / img" in out and "| sparse encoder |" in out
+    rows = json.loads(path.read_text())["rows"]
+    assert [r["ops"] for r in rows] == ["warp", "reference"]
+    assert all(r["ms"] > 0 and r["stages_ms"]["view transform"] > 0 for r in rows)
+
+
 def test_cli_train_smoke_and_resume(tmp_path, capsys):
     args = ["train", "--preset", "attbev-tiny", "--steps", "2", "--warmup", "1", "--log-every", "1", "--out", str(tmp_path)]
     assert cli.main(args) == 0

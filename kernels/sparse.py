@@ -6,8 +6,13 @@
 # ops in attbev_warp.ops.sparse): a hash of the active sites' packed
 # (b, x, y, z) keys (the voxel module's table), the input site of every
 # (kernel offset, output site), and the candidate output sites of a
-# strided convolution.
+# strided convolution; and the convolution itself through a kernel map
+# (gather_conv: each thread sums its output site's K inputs for 4 output
+# channels in a fixed order, so no columns are materialised and no atomics
+# are used: bit-identical results).
 ###########################################################################
+
+from typing import Any
 
 import warp as wp
 
@@ -108,3 +113,44 @@ def candidate_outputs(
         if x < out_shape[0] and y < out_shape[1] and z < out_shape[2]:
             key = site_key(in_coords[i, 0], x, y, z, out_shape)
     keys[i, k] = key
+
+
+@wp.kernel
+def gather_conv(
+    x: wp.array2d[Any],
+    weight: wp.array3d[Any],
+    kernel_map: wp.array2d[wp.int32],
+    # outputs
+    out: wp.array2d[Any],
+):
+    """out[j, c..c+3] = sum over k, ci of x[kernel_map[k, j], ci] * weight[k, ci, c..c+3], c = 4 * tid[1].
+
+    x [M_in, Cin] and out [M_out, Cout] of dtype T; weight [K, Cin, Cout] of the accumulator dtype A.
+    Threads of one site are neighbours: they read the same x row (one broadcast load) and adjacent weights.
+    """
+    j, g = wp.tid()
+    c = g * 4
+    a0 = weight.dtype(0.0)
+    a1 = weight.dtype(0.0)
+    a2 = weight.dtype(0.0)
+    a3 = weight.dtype(0.0)
+    for k in range(kernel_map.shape[0]):
+        i = kernel_map[k, j]
+        if i >= 0:
+            for ci in range(x.shape[1]):
+                v = weight.dtype(x[i, ci])
+                a0 += v * weight[k, ci, c]
+                a1 += v * weight[k, ci, c + 1]
+                a2 += v * weight[k, ci, c + 2]
+                a3 += v * weight[k, ci, c + 3]
+    out[j, c] = out.dtype(a0)
+    out[j, c + 1] = out.dtype(a1)
+    out[j, c + 2] = out.dtype(a2)
+    out[j, c + 3] = out.dtype(a3)
+
+
+# Typed instances, created before any launch (one module build): data dtype T, accumulator dtype A.
+GATHER_CONV = {
+    t: wp.overload(gather_conv, {"x": wp.array2d[t], "weight": wp.array3d[a], "out": wp.array2d[t]})
+    for t, a in ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32), (wp.float64, wp.float64))
+}

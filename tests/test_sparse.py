@@ -122,18 +122,22 @@ def test_sparse_encoder_keys_and_layout(device):
             assert torch.equal(bev[:, c * 2 + z], dense[:, c, :, :, z])  # channel c * 2 + z, rows x, columns y
 
 
-@pytest.mark.parametrize("block_bytes", [sparse_ops.BLOCK_BYTES, 1000])  # one block; blocks of 2 rows
-def test_sparse_conv_op_gradcheck_determinism_and_opcheck(device, block_bytes, monkeypatch):
+@pytest.mark.parametrize("algorithm, block_bytes", [
+    ("gather_gemm", sparse_ops.BLOCK_BYTES), ("gather_gemm", 1000), ("fused", 1000),  # one block; blocks of 2 rows
+])
+def test_sparse_conv_op_gradcheck_determinism_and_opcheck(device, algorithm, block_bytes, monkeypatch):
+    """Cout = 3 also checks the fused kernel's padding to 4 output channels per thread."""
     monkeypatch.setattr(sparse_ops, "BLOCK_BYTES", block_bytes)
     x = random_sparse(device, shape=(5, 4, 3), c=2, density=0.4, seed=5)
     kmap = sparse_ops.kernel_map(x.indices, x.spatial_shape, x.indices, 3, 1, 1)
     assert len(sparse_ops._blocks(x.features, kmap)) == (1 if block_bytes > 10**6 else -(-kmap.shape[1] // 2))
     feats = x.features.clone().requires_grad_(True)
     weight = torch.randn((3, 27, 2), dtype=torch.float64, device=device, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda f, w: sparse_ops.sparse_conv(f, w, kmap), (feats, weight))
-    runs = [torch.autograd.grad(sparse_ops.sparse_conv(feats, weight, kmap).square().sum(), (feats, weight)) for _ in range(2)]
+    conv = lambda f, w: sparse_ops.sparse_conv(f, w, kmap, algorithm)  # noqa: E731
+    assert torch.autograd.gradcheck(conv, (feats, weight))
+    runs = [torch.autograd.grad(conv(feats, weight).square().sum(), (feats, weight)) for _ in range(2)]
     assert all(torch.equal(a, b) for a, b in zip(*runs))
-    torch.library.opcheck(torch.ops.attbev.sparse_conv, (feats, weight, kmap))
+    torch.library.opcheck(torch.ops.attbev.sparse_conv, (feats, weight, kmap, algorithm))
     with pytest.raises(ValueError, match="weight must be"):
         sparse_ops.sparse_conv(feats, weight[:, :26], kmap)
 
@@ -157,3 +161,25 @@ def test_index_maps_match_their_references(device, shape, kernel, stride, paddin
     none = x.indices[:0]
     assert torch.equal(sparse_ops.kernel_map_reference(none, shape, out, kernel, stride, padding),
                        sparse_ops.kernel_map(none, shape, out, kernel, stride, padding))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+def test_fused_and_gather_gemm_agree(device, dtype):
+    """The Warp gather_conv kernel and the gather + GEMM path give the same convolution and feature gradient
+    (float32 accumulation in both for half inputs); 'auto' picks fused on CUDA, gather_gemm on CPU."""
+    x = random_sparse(device, shape=(12, 10, 8), c=8, density=0.3, seed=7, dtype=dtype)
+    kmap = sparse_ops.kernel_map(x.indices, x.spatial_shape, x.indices, 3, 1, 1)
+    weight = torch.randn((16, 27, 8), device=device).to(dtype) * 0.2
+    outs = {}
+    for algorithm in ("fused", "gather_gemm"):
+        feats = x.features.clone().requires_grad_(True)
+        out = sparse_ops.sparse_conv(feats, weight, kmap, algorithm)
+        out.float().square().sum().backward()
+        outs[algorithm] = (out.float(), feats.grad.float())
+    tol = {"rtol": 1e-5, "atol": 1e-5} if dtype == torch.float32 else {"rtol": 2e-2, "atol": 5e-2}
+    for a, b in zip(outs["fused"], outs["gather_gemm"]):
+        torch.testing.assert_close(a, b, **tol)
+    auto = sparse_ops.sparse_conv(x.features, weight, kmap)
+    assert torch.equal(auto.float(), outs["fused" if device.type == "cuda" else "gather_gemm"][0])
+    with pytest.raises(ValueError, match="algorithm must be one of"):
+        sparse_ops.sparse_conv(x.features, weight, kmap, "winograd")

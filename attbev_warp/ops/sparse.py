@@ -160,17 +160,25 @@ def kernel_map_reference(in_coords: Tensor, in_shape: Sequence[int], out_coords:
     return torch.where(found, order[pos], -1).T.contiguous().int()
 
 
-def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor) -> Tensor:
+def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str = "auto") -> Tensor:
     """Convolve active sites through a kernel map: ``out[j] = sum_k features[kmap[k, j]] @ weight[:, k].T``.
 
     Args:
         features: [M_in, Cin] float; weight: [Cout, K, Cin]; kmap: int32 [K, M_out] (-1: no input).
+        algorithm: how the output and the feature gradient are computed (the weight gradient is always
+            ``gather_gemm``); all are output-stationary, with no scatter-add, so results are bit-identical
+            run to run:
+
+            * ``"fused"``: the Warp kernel ``gather_conv``, one thread per (output site, 4 output
+              channels) summing its K inputs straight from ``features`` (nothing materialised);
+            * ``"gather_gemm"``: the K inputs of each output row gathered into [rows, K * Cin] blocks
+              (at most BLOCK_BYTES each), one torch GEMM per block;
+            * ``"auto"`` (default): ``fused`` on CUDA, ``gather_gemm`` on CPU (Warp runs CPU kernels
+              on one thread; torch's GEMM uses every core).
 
     Returns:
-        [M_out, Cout]. Differentiable in features and weight. Forward and backward gather the K
-        inputs of each output row into one [rows, K * Cin] block (at most BLOCK_BYTES) and multiply
-        it by the weight in one GEMM: no scatter-add and fixed shapes, so results are bit-identical
-        run to run; two launches per block instead of ~5 per offset.
+        [M_out, Cout] in features' dtype (the autocast dtype under autocast; float32 accumulation for
+        half types). Differentiable in features and weight.
     """
     _checks.tensor("features", features, ndim=2, dtypes=_checks.FLOAT_DTYPES)
     _checks.tensor("weight", weight, ndim=3, dtypes=_checks.FLOAT_DTYPES, device=features.device)
@@ -180,10 +188,17 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor) -> Tensor:
             f"weight must be [Cout, K, Cin] with K = kmap.shape[0] = {kmap.shape[0]} and Cin = features.shape[1] = "
             f"{features.shape[1]}, got {list(weight.shape)}"
         )
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
     device = features.device.type
+    if algorithm == "auto":
+        algorithm = "fused" if device == "cuda" else "gather_gemm"
     if torch.is_autocast_enabled(device):  # a custom op is not cast by autocast: take its dtype here
         features = features.to(torch.get_autocast_dtype(device))
-    return torch.ops.attbev.sparse_conv(features, weight.to(features.dtype), kmap)
+    return torch.ops.attbev.sparse_conv(features.contiguous(), weight.to(features.dtype), kmap.contiguous(), algorithm)
+
+
+ALGORITHMS = ("auto", "fused", "gather_gemm")
 
 
 BLOCK_BYTES = 64 << 20  # gathered input columns per GEMM block (memory bound of one convolution)
@@ -215,14 +230,31 @@ def _conv_through(x: Tensor, weight: Tensor, index: Tensor) -> Tensor:
     return torch.cat(out) if out else x.new_zeros((0, weight.shape[1]))
 
 
+def _gather_conv(x: Tensor, weight: Tensor, index: Tensor) -> Tensor:
+    """out[j] = sum_k x[index[k, j]] @ weight[k] (weight [K, C, Cout]; -1 reads nothing): the Warp kernel."""
+    k, c, cout = weight.shape
+    acc = torch.float32 if x.dtype in (torch.float16, torch.bfloat16) else x.dtype
+    w = torch.nn.functional.pad(weight.to(acc), (0, -cout % 4)).contiguous()  # 4 output channels per thread
+    out = x.new_empty((index.shape[1], w.shape[2]))
+    with _warp.stream_scope(x):
+        _warp.launch(K.GATHER_CONV[_warp.wp_dtype(x.dtype)], (index.shape[1], w.shape[2] // 4), [x, w, index], [out], x)
+    return out[:, :cout].contiguous() if cout % 4 else out
+
+
+def _convolve(x: Tensor, weight: Tensor, index: Tensor, algorithm: str) -> Tensor:
+    """out[j] = sum_k x[index[k, j]] @ weight[k] for weight [K, C, Cout], by ``algorithm`` (see sparse_conv)."""
+    if algorithm == "fused":
+        return _gather_conv(x, weight, index)
+    return _conv_through(x, weight.reshape(-1, weight.shape[2]), index)
+
+
 @torch.library.custom_op("attbev::sparse_conv", mutates_args=())
-def _sparse_conv_op(features: Tensor, weight: Tensor, kmap: Tensor) -> Tensor:
-    cout = weight.shape[0]
-    return _conv_through(features, weight.reshape(cout, -1).T, kmap)
+def _sparse_conv_op(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str) -> Tensor:
+    return _convolve(features, weight.permute(1, 2, 0), kmap, algorithm)
 
 
 @_sparse_conv_op.register_fake
-def _(features, weight, kmap):
+def _(features, weight, kmap, algorithm):
     return features.new_empty((kmap.shape[1], weight.shape[0]))
 
 
@@ -236,7 +268,7 @@ def transpose_kernel_map(kmap: Tensor, num_inputs: int) -> Tensor:
 
 
 def _sparse_conv_setup(ctx, inputs, output):
-    features, weight, kmap = inputs
+    features, weight, kmap, ctx.algorithm = inputs
     ctx.save_for_backward(features, weight, kmap)
 
 
@@ -246,13 +278,13 @@ def _sparse_conv_backward(ctx, grad_out):
     grad_out = grad_out.to(features.dtype).contiguous()
     # d features: the transposed map gathers output gradients per input (no scatter-add).
     tmap = transpose_kernel_map(kmap, features.shape[0])
-    grad_features = _conv_through(grad_out, weight.permute(1, 0, 2).reshape(k * cout, cin), tmap)
+    grad_features = torch.ops.attbev.sparse_conv(grad_out, weight.permute(2, 1, 0), tmap, ctx.algorithm)
     # d weight = grad_out^T @ columns, summed over the same row blocks in order.
     padded = _padded(features)
     grad_weight = weight.new_zeros((cout, k * cin))
     for i, j in _blocks(features, kmap):
         grad_weight = grad_weight + grad_out[i:j].T @ _columns(padded, kmap, i, j)
-    return grad_features, grad_weight.view(cout, k, cin), None
+    return grad_features, grad_weight.view(cout, k, cin), None, None
 
 
 _sparse_conv_op.register_autograd(_sparse_conv_backward, setup_context=_sparse_conv_setup)

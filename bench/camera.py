@@ -38,15 +38,12 @@ def cases(device: torch.device) -> list[Case]:
 
     size = "6x118x32x88, C=80, 360^2"
     feats_cl = feats.detach().permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
-    # Points per thread: the default against other chunk sizes (1024 > the largest cell: no chunking).
-    plans = {chunk: camera.bev_pool_plan(geometry, chunk=chunk) for chunk in (16, 32, 128, 1024)}
-    sweep = [
-        Case(f"bev_pool fwd chunk={chunk} (vs {camera.DEFAULT_CHUNK})", size,
-             lambda p=p: camera.bev_pool(depth.detach(), feats.detach(), p),
-             lambda: camera.bev_pool(depth.detach(), feats.detach(), plan))
-        for chunk, p in plans.items()
-    ]
-    return sweep + [
+    _, gz, gx, gy = plan.bev_shape
+    plane_major = [plan.ranks_depth, plan.ranks_feat, plan.pool, plan.ranks_bev, plan.pixel_groups, list(plan.bev_shape), gx * gy]
+    return [
+        # The (c, x, y)-plane writes of the earlier layout against the cell-major (channels_last) rows of now.
+        Case("bev_pool fwd cell-major out (vs C-plane writes)", size, lambda: camera.bev_pool(depth.detach(), feats.detach(), plan),
+             lambda: camera._pool(depth.detach(), feats.detach(), *plane_major)),
         Case("bev_pool fwd channels-last feats (vs v2-style)", size,
              lambda: camera.bev_pool(depth.detach(), feats_cl, plan), lambda: _bev_pool_v2_style(depth.detach(), feats_cl, plan)),
         Case("frustum_geometry", "6 cams, 118x32x88", lambda: camera.frustum_geometry(*geom_args),

@@ -83,7 +83,7 @@ def test_bev_pool_matches_lifted_reference(device, b, n, chunk, exact):
     depth, feats = pool_inputs(geometry, device=device)
     got = camera.bev_pool(depth, feats, plan)
     want = camera.bev_pool_reference(depth, feats, geometry, **BOUNDS, exact_bevfusion=exact)
-    assert got.shape == (b, 4, 40, 40)
+    assert got.shape == (b, 4, 40, 40) and got.is_contiguous(memory_format=torch.channels_last)  # one z cell
     torch.testing.assert_close(got, want)
     # Some frustum points fall outside the grid, some inside: the case is not trivial.
     assert 0 < plan.ranks_depth.shape[0] < depth.numel()

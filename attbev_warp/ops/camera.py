@@ -415,8 +415,10 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
     Returns:
         [B, Z*C, X, Y] (channel z * C + c): out[b, z*C + c, x, y] = sum over the frustum points
         in cell (x, y, z) of depth * feats[..., c]. float16/bfloat16 are pooled in float32 and
-        returned in their dtype. Differentiable in depth and feats; deterministic (fixed sum
-        order, no float atomics) forward and backward.
+        returned in their dtype. With one z cell the tensor is in ``torch.channels_last`` memory
+        format (the kernel writes each cell's C channels as one row); use ``.contiguous()`` for
+        NCHW storage. Differentiable in depth and feats; deterministic (fixed sum order, no float
+        atomics) forward and backward.
     """
     _checks.tensor("depth", depth, ndim=5, dtypes=_checks.FLOAT_DTYPES)
     _checks.tensor("feats", feats, ndim=5, dtypes=_checks.FLOAT_DTYPES, device=depth.device)
@@ -429,9 +431,15 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
         raise ValueError(f"depth must be [B, N, D, fH, fW] = {[b, n, d, fh, fw]} (the plan's), got {list(depth.shape)}")
     if feats.shape[:2] != depth.shape[:2] or feats.shape[3:] != depth.shape[3:]:
         raise ValueError(f"feats must be [B, N, C, fH, fW] = {[b, n, 'C', fh, fw]}, got {list(feats.shape)}")
-    _, gz, gx, gy = plan.bev_shape
-    return _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.ranks_bev, plan.pixel_groups,
-                 list(plan.bev_shape), gx * gy)
+    b, gz, gx, gy = plan.bev_shape
+    if gz > 1:
+        return _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.ranks_bev, plan.pixel_groups,
+                     list(plan.bev_shape), gx * gy)
+    # One z cell (BEVFusion): pool cell-major, the threads of a cell writing one coalesced row, and hand the
+    # buffer out as the [B, C, X, Y] tensor it is in channels_last memory format (no transposing copy).
+    out = _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.ranks_bev, plan.pixel_groups,
+                list(plan.bev_shape), 1)
+    return out.view(b, gx, gy, -1).permute(0, 3, 1, 2)
 
 
 def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: Schedule, ranks_bev: Tensor,

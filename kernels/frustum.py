@@ -167,11 +167,16 @@ def split_offset(index: int, inner: int, channels: int) -> int:
 
 @wp.func
 def store_chunk(acc: Any, dest: int, c: int, channels: int, inner: int, out: wp.array[Any], partial: wp.array2d[Any]):
-    """A chunk's sum goes to its run's item (dest >= 0) or, for a run of several chunks, to its slot -1 - dest."""
+    """Channels c..c+3 (those < channels) of a chunk's sum go to its run's item (dest >= 0) or, for a run of
+    several chunks, to its slot -1 - dest."""
+    n = wp.min(channels - c, 4)
     if dest >= 0:
-        out[split_offset(dest, inner, channels) + c * inner] = acc
+        o = split_offset(dest, inner, channels) + c * inner
+        for i in range(n):
+            out[o + i * inner] = acc[i]
     else:
-        partial[-1 - dest, c] = acc
+        for i in range(n):
+            partial[-1 - dest, c + i] = acc[i]
 
 
 @wp.kernel
@@ -189,30 +194,32 @@ def bev_pool_forward(
     out: wp.array[Any],
     partial: wp.array2d[Any],
 ):
-    """Sum of depth * feats[pixel, c] over one chunk of a cell's points, one thread per (chunk, c).
+    """Sum of depth * feats[pixel, c..c+3] over one chunk of a cell's points, one thread per (chunk, 4 channels).
 
-    feats is channels-last [pixels, C], so the threads of a warp (consecutive c) read one
-    coalesced row (2x faster than channels-first reads, measured on the H100). Four points
-    are loaded before any is used (a thread stalls at a load's first use). out is a flat
-    [outer, C, out_inner] buffer: out_inner = X * Y for the (B, Z*C, X, Y) BEV, 1 for cell-major.
+    feats is channels-last, as 4-vectors [pixels * C4] (channels padded to C4 * 4), so a thread
+    loads its 4 channels at once and the threads of a chunk read one coalesced row; the ranks
+    and depth of a point are loaded once per 4 channels. Four points are loaded before any is
+    used (a thread stalls at a load's first use). out is a flat [outer, C, out_inner] buffer:
+    out_inner = X * Y for the (B, Z*C, X, Y) BEV, 1 for cell-major.
     """
-    j, c = wp.tid()
+    j, g = wp.tid()
+    c4 = (channels + 3) / 4
     k = chunk_start[j]
     end = k + chunk_length[j]
-    acc = out.dtype(0.0)
+    acc = feats.dtype(0.0)
     while k + 3 < end:
         d0, d1, d2, d3 = ranks_depth[k], ranks_depth[k + 1], ranks_depth[k + 2], ranks_depth[k + 3]
         f0, f1, f2, f3 = ranks_feat[k], ranks_feat[k + 1], ranks_feat[k + 2], ranks_feat[k + 3]
-        v0 = depth[d0] * feats[f0 * channels + c]
-        v1 = depth[d1] * feats[f1 * channels + c]
-        v2 = depth[d2] * feats[f2 * channels + c]
-        v3 = depth[d3] * feats[f3 * channels + c]
+        v0 = depth[d0] * feats[f0 * c4 + g]
+        v1 = depth[d1] * feats[f1 * c4 + g]
+        v2 = depth[d2] * feats[f2 * c4 + g]
+        v3 = depth[d3] * feats[f3 * c4 + g]
         acc = acc + v0 + v1 + v2 + v3
         k += 4
     while k < end:
-        acc += depth[ranks_depth[k]] * feats[ranks_feat[k] * channels + c]
+        acc += depth[ranks_depth[k]] * feats[ranks_feat[k] * c4 + g]
         k += 1
-    store_chunk(acc, chunk_dest[j], c, channels, out_inner, out, partial)
+    store_chunk(acc, chunk_dest[j], g * 4, channels, out_inner, out, partial)
 
 
 @wp.kernel
@@ -246,22 +253,24 @@ def bev_pool_backward_depth(
     # outputs
     grad_depth: wp.array[Any],
 ):
-    """d depth of each kept point = sum_c grad_out[cell, c] * feats[pixel, c] (cell-major grad_out, channels-last
-    feats; each depth entry has one point)."""
+    """d depth of each kept point = sum_c grad_out[cell, c] * feats[pixel, c] (each depth entry has one point).
+
+    grad_out (cell-major) and feats (channels-last) are 4-vector rows [* , C4] with zero padding, so a thread
+    reads its two rows 4 channels per load, two rows' loads in flight at a time."""
     k = wp.tid()
-    fo = ranks_feat[k] * channels
-    go = ranks_bev[k] * channels
-    acc = grad_depth.dtype(0.0)
+    c4 = (channels + 3) / 4
+    fo = ranks_feat[k] * c4
+    go = ranks_bev[k] * c4
+    acc = grad_out.dtype(0.0)
     c = int(0)
-    while c + 3 < channels:
-        g0, g1, g2, g3 = grad_out[go + c], grad_out[go + c + 1], grad_out[go + c + 2], grad_out[go + c + 3]
-        f0, f1, f2, f3 = feats[fo + c], feats[fo + c + 1], feats[fo + c + 2], feats[fo + c + 3]
-        acc = acc + g0 * f0 + g1 * f1 + g2 * f2 + g3 * f3
-        c += 4
-    while c < channels:
-        acc += grad_out[go + c] * feats[fo + c]
-        c += 1
-    grad_depth[ranks_depth[k]] = acc
+    while c + 1 < c4:
+        g0, g1 = grad_out[go + c], grad_out[go + c + 1]
+        f0, f1 = feats[fo + c], feats[fo + c + 1]
+        acc = acc + wp.cw_mul(g0, f0) + wp.cw_mul(g1, f1)
+        c += 2
+    if c < c4:
+        acc += wp.cw_mul(grad_out[go + c], feats[fo + c])
+    grad_depth[ranks_depth[k]] = acc[0] + acc[1] + acc[2] + acc[3]
 
 
 @wp.kernel
@@ -276,29 +285,34 @@ def bev_pool_backward_feats(
     # outputs
     grad_feats: wp.array[Any],
 ):
-    """d feats[q, c] = sum over pixel q's kept points of grad_out[cell, c] * depth, one thread per (pixel, c).
+    """d feats[q, c..c+3] = sum over pixel q's kept points of grad_out[cell, c..c+3] * depth, one thread per
+    (pixel, 4 channels).
 
     The pixel_* arrays list the kept points grouped by pixel (at most D per pixel), so the
     sum order is fixed: no atomics, bit-identical gradients run to run. grad_out is
-    cell-major [cells, C] and grad_feats channels-last [pixels, C]: coalesced.
+    cell-major 4-vector rows [cells, C4] (zero-padded) and grad_feats channels-last [pixels, C]:
+    coalesced.
     """
-    q, c = wp.tid()
+    q, g = wp.tid()
+    c4 = (channels + 3) / 4
     t = pixel_starts[q]
     end = t + pixel_lengths[q]
-    acc = grad_feats.dtype(0.0)
+    acc = grad_out.dtype(0.0)
     while t + 3 < end:
         b0, b1, b2, b3 = pixel_ranks_bev[t], pixel_ranks_bev[t + 1], pixel_ranks_bev[t + 2], pixel_ranks_bev[t + 3]
         d0, d1, d2, d3 = pixel_ranks_depth[t], pixel_ranks_depth[t + 1], pixel_ranks_depth[t + 2], pixel_ranks_depth[t + 3]
-        v0 = grad_out[b0 * channels + c] * depth[d0]
-        v1 = grad_out[b1 * channels + c] * depth[d1]
-        v2 = grad_out[b2 * channels + c] * depth[d2]
-        v3 = grad_out[b3 * channels + c] * depth[d3]
+        v0 = grad_out[b0 * c4 + g] * depth[d0]
+        v1 = grad_out[b1 * c4 + g] * depth[d1]
+        v2 = grad_out[b2 * c4 + g] * depth[d2]
+        v3 = grad_out[b3 * c4 + g] * depth[d3]
         acc = acc + v0 + v1 + v2 + v3
         t += 4
     while t < end:
-        acc += grad_out[pixel_ranks_bev[t] * channels + c] * depth[pixel_ranks_depth[t]]
+        acc += grad_out[pixel_ranks_bev[t] * c4 + g] * depth[pixel_ranks_depth[t]]
         t += 1
-    grad_feats[q * channels + c] = acc
+    c = g * 4
+    for i in range(wp.min(channels - c, 4)):
+        grad_feats[q * channels + c + i] = acc[i]
 
 
 @wp.func
@@ -393,9 +407,10 @@ def clear_empty_pixels(
 
 # Typed instances of the generic kernels, created before any launch (one module build).
 FLOAT_TYPES = (wp.float32, wp.float64)
+VEC4 = {wp.float32: wp.vec4f, wp.float64: wp.vec4d}
 BEV_POOL_FORWARD = {
     t: wp.overload(
-        bev_pool_forward, {"depth": wp.array[t], "feats": wp.array[t], "out": wp.array[t], "partial": wp.array2d[t]}
+        bev_pool_forward, {"depth": wp.array[t], "feats": wp.array[VEC4[t]], "out": wp.array[t], "partial": wp.array2d[t]}
     )
     for t in FLOAT_TYPES
 }
@@ -404,13 +419,13 @@ SUM_CHUNK_PARTIALS = {
 }
 BEV_POOL_BACKWARD_DEPTH = {
     t: wp.overload(
-        bev_pool_backward_depth, {"grad_out": wp.array[t], "feats": wp.array[t], "grad_depth": wp.array[t]}
+        bev_pool_backward_depth, {"grad_out": wp.array[VEC4[t]], "feats": wp.array[VEC4[t]], "grad_depth": wp.array[t]}
     )
     for t in FLOAT_TYPES
 }
 BEV_POOL_BACKWARD_FEATS = {
     t: wp.overload(
-        bev_pool_backward_feats, {"grad_out": wp.array[t], "depth": wp.array[t], "grad_feats": wp.array[t]}
+        bev_pool_backward_feats, {"grad_out": wp.array[VEC4[t]], "depth": wp.array[t], "grad_feats": wp.array[t]}
     )
     for t in FLOAT_TYPES
 }

@@ -464,6 +464,16 @@ def _flat(t: Tensor) -> Tensor:
     return t.as_strided((t.numel(),), (1,))
 
 
+def _vec4_rows(t: Tensor, channels: int) -> Tensor:
+    """Dense t holding rows of ``channels`` values in memory order (channels-last feats, cell-major gradients) as
+    [rows * ceil(C / 4), 4]: in place when C % 4 == 0, else a copy with each row zero-padded to a multiple of 4
+    (the kernels read 4 channels per load)."""
+    rows = _flat(t).view(-1, channels)
+    if channels % 4:
+        rows = torch.nn.functional.pad(rows, (0, -channels % 4))
+    return rows.view(-1, 4)
+
+
 @torch.library.custom_op("attbev::bev_pool", mutates_args=())
 def _bev_pool_op(
     depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: List[Tensor], pool_slots: int,
@@ -475,11 +485,12 @@ def _bev_pool_op(
     out = depth.new_zeros(_bev_out_shape(feats, bev_shape))  # cells no point reaches stay 0
     chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest = pool
     partial = depth.new_empty((pool_slots, c))
+    rows = _vec4_rows(feats, c)  # held until the launch is queued (a descriptor does not keep its tensor alive)
     wt = _warp.wp_dtype(depth.dtype)
     with _warp.stream_scope(depth):
         _warp.launch(
-            K.BEV_POOL_FORWARD[wt], (chunk_start.shape[0], c),
-            [_flat(depth), _flat(feats), ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest, c, out_inner],
+            K.BEV_POOL_FORWARD[wt], (chunk_start.shape[0], -(-c // 4)),
+            [_flat(depth), _warp.arg(rows, 1), ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest, c, out_inner],
             [out.view(-1), partial], depth,
         )
         _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
@@ -502,7 +513,7 @@ def _bev_pool_backward_op(
     if out_inner != 1:  # [B, Z*C, X, Y] -> cell-major [B, Z, X, Y, C]: the kernels' reads coalesce
         b, _, gx, gy = grad_out.shape
         grad_out = grad_out.reshape(b, -1, c, gx, gy).permute(0, 1, 3, 4, 2)
-    grad_out = grad_out.contiguous()
+    grad_rows, feat_rows = _vec4_rows(grad_out.contiguous(), c), _vec4_rows(feats, c)  # held until launched
     grad_depth = torch.zeros_like(depth)  # frustum points outside the grid get no gradient
     grad_feats = torch.empty_like(feats)  # same (channels-last) storage as feats; every pixel is written
     pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths = pixel_groups
@@ -510,11 +521,12 @@ def _bev_pool_backward_op(
     with _warp.stream_scope(depth):
         _warp.launch(
             K.BEV_POOL_BACKWARD_DEPTH[wt], ranks_depth.shape[0],
-            [_flat(grad_out), _flat(feats), ranks_depth, ranks_feat, ranks_bev, c], [_flat(grad_depth)], depth,
+            [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), ranks_depth, ranks_feat, ranks_bev, c], [_flat(grad_depth)],
+            depth,
         )
         _warp.launch(
-            K.BEV_POOL_BACKWARD_FEATS[wt], (pixel_starts.shape[0], c),
-            [_flat(grad_out), _flat(depth), pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths, c],
+            K.BEV_POOL_BACKWARD_FEATS[wt], (pixel_starts.shape[0], -(-c // 4)),
+            [_warp.arg(grad_rows, 1), _flat(depth), pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths, c],
             [_flat(grad_feats)], depth,
         )
     return grad_depth, grad_feats

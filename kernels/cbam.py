@@ -22,16 +22,12 @@ from typing import Any
 
 import warp as wp
 
+from .common import takes_max
+
 # Backward kernels are written out; Warp's adjoint would misplace a max's gradient.
 wp.set_module_options({"enable_backward": False})
 
 UNROLL = wp.constant(4)
-
-
-@wp.func
-def takes_max(x: Any, best: Any) -> bool:
-    """x replaces the running max: larger, or the first NaN (NaN propagates, as torch.amax)."""
-    return x > best or (x != x and best == best)
 
 
 @wp.func

@@ -16,6 +16,8 @@ from typing import Any
 
 import warp as wp
 
+from .common import takes_max
+
 # Every kernel here has an explicit backward kernel (or none is needed), so
 # Warp's adjoints are never generated: it would get the max reduction wrong.
 wp.set_module_options({"enable_backward": False})
@@ -273,7 +275,7 @@ def segment_bounds(
 @wp.func
 def keep_max(x: Any, i: int, best: Any, best_i: int):
     """x (point i) replaces the running max when larger, or when it is the first NaN (NaN propagates)."""
-    if x > best or (x != x and best == best):
+    if takes_max(x, best):
         return x, i
     return best, best_i
 

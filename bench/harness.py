@@ -11,7 +11,10 @@ Per case and device it measures, after warm-up (the first calls compile Warp mod
   call issued (torch.profiler / CUPTI), summed per call, mean of ``iters`` calls:
   what the GPU itself spends, with no host gaps.
 
-The ratio is reference / ours: above 1 means ours is faster.
+* ``memory`` (CUDA only): MB one call allocates above what was allocated before it, at its
+  peak, its outputs included (``torch.cuda.max_memory_allocated``).
+
+The ratio is reference / ours: above 1 means ours is faster (or, for memory, smaller).
 """
 
 from __future__ import annotations
@@ -82,7 +85,21 @@ def measure(fn: Callable[[], Any], device: torch.device, iters: int, warmup: int
     if device.type == "cuda":
         out["gpu"] = time_events(fn, iters)
         out["kernels"] = time_kernels(fn, device, iters)
+        out["memory"] = peak_memory(fn, device)
     return out
+
+
+def peak_memory(fn: Callable[[], Any], device: torch.device) -> float:
+    """MB allocated by one call above what was allocated before it, at its peak (the call's outputs included)."""
+    _sync(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    base = torch.cuda.memory_allocated(device)
+    fn()
+    _sync(device)
+    return (torch.cuda.max_memory_allocated(device) - base) / 2**20
+
+
+UNITS = {"wall": "us", "gpu": "us", "kernels": "us", "memory": "MB"}
 
 
 def run(cases: list[Case], device: torch.device, iters: int, warmup: int = 3) -> list[dict]:
@@ -91,7 +108,7 @@ def run(cases: list[Case], device: torch.device, iters: int, warmup: int = 3) ->
     for case in cases:
         ours = measure(case.ours, device, iters, warmup)
         ref = measure(case.reference, device, iters, warmup) if case.reference else {}
-        for metric, us in ours.items():
+        for metric, value in ours.items():
             r = ref.get(metric)
             rows.append(
                 {
@@ -99,23 +116,23 @@ def run(cases: list[Case], device: torch.device, iters: int, warmup: int = 3) ->
                     "size": case.size,
                     "device": str(device),
                     "metric": metric,
-                    "ours_us": round(us, 1),
-                    "reference_us": None if r is None else round(r, 1),
-                    "ratio": None if r is None else round(r / us, 2),
+                    "unit": UNITS[metric],
+                    "ours": round(value, 1),
+                    "reference": None if r is None else round(r, 1),
+                    "ratio": None if r is None or value == 0 else round(r / value, 2),
                 }
             )
     return rows
 
 
 def format_table(rows: list[dict]) -> str:
-    head = f"{'op':<32} {'size':<26} {'device':<7} {'metric':<8} {'ours us':>11} {'reference us':>13} {'ratio':>7}"
+    head = f"{'op':<32} {'size':<26} {'device':<7} {'metric':<11} {'ours':>11} {'reference':>11} {'ratio':>7}"
     lines = [head, "-" * len(head)]
     for r in rows:
-        ref = "-" if r["reference_us"] is None else f"{r['reference_us']:.1f}"
+        ref = "-" if r["reference"] is None else f"{r['reference']:.1f}"
         ratio = "-" if r["ratio"] is None else f"{r['ratio']:.2f}"
-        lines.append(
-            f"{r['op']:<32} {r['size']:<26} {r['device']:<7} {r['metric']:<8} {r['ours_us']:>11.1f} {ref:>13} {ratio:>7}"
-        )
+        metric = f"{r['metric']} {r['unit']}"
+        lines.append(f"{r['op']:<32} {r['size']:<26} {r['device']:<7} {metric:<11} {r['ours']:>11.1f} {ref:>11} {ratio:>7}")
     return "\n".join(lines)
 
 

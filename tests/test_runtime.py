@@ -92,7 +92,7 @@ def test_cli_bench_ops_writes_table_and_json(tmp_path, capsys):
     assert "voxelize+dynamic_mean" in out and "hard_voxelize 10p/160k" in out and "ratio" in out
     rows = json.loads(path.read_text())["rows"]
     assert {r["op"] for r in rows} >= {"voxelize", "dynamic_scatter mean", "hard_voxelize 10p/160k"}
-    assert all(r["ours_us"] > 0 for r in rows)
+    assert all(r["ours"] > 0 and r["unit"] == "us" for r in rows)  # CPU rows: wall time only
 
 
 def test_cli_rejects_unknown_family(capsys):

@@ -29,14 +29,14 @@ def cases(device: torch.device) -> list[Case]:
     size = f"{m // 1000}k sites"
     kmap = sparse_ops.kernel_map(coords, SHAPE, coords, 3, 1, 1)
     w = subm.weight.detach().reshape(16, 27, 16)
-    x64, w64 = torch.randn((m, 64), device=device), torch.randn((64, 27, 64), device=device) * 0.02
+    wide = {c: (torch.randn((m, c), device=device), torch.randn((c, 27, c), device=device) * 0.02) for c in (16, 64, 128)}
     return [
         Case("sparse kernel_map subm3", size, lambda: sparse_ops.kernel_map(coords, SHAPE, coords, 3, 1, 1), None),
         Case("SubMConv3d 16->16", size, lambda: subm(x16), None),
         Case("sparse_conv 16->16 subm3 fused (vs gather_gemm)", size, lambda: sparse_ops.sparse_conv(x16.features, w, kmap, "fused"),
              lambda: sparse_ops.sparse_conv(x16.features, w, kmap, "gather_gemm")),
-        Case("sparse_conv 64->64 subm3 fused (vs gather_gemm)", size, lambda: sparse_ops.sparse_conv(x64, w64, kmap, "fused"),
-             lambda: sparse_ops.sparse_conv(x64, w64, kmap, "gather_gemm")),
+        *[Case(f"sparse_conv {c}->{c} subm3 pairs (vs fused)", size, lambda x=x, w=w: sparse_ops.sparse_conv(x, w, kmap, "pairs"),
+               lambda x=x, w=w: sparse_ops.sparse_conv(x, w, kmap, "fused")) for c, (x, w) in wide.items()],
         Case("SubMConv3d 16->16 (vs dense)", f"{small.shape[0]} sites, 128x128x41",
              lambda: subm(xs), lambda: F.conv3d(dense, weight, padding=1)),
         Case("BEVFusionSparseEncoder fwd", size, lambda: encoder(feats, coords, 1), None),

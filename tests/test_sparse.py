@@ -123,7 +123,7 @@ def test_sparse_encoder_keys_and_layout(device):
 
 
 @pytest.mark.parametrize("algorithm, block_bytes", [
-    ("gather_gemm", sparse_ops.BLOCK_BYTES), ("gather_gemm", 1000), ("fused", 1000),  # one block; blocks of 2 rows
+    ("gather_gemm", sparse_ops.BLOCK_BYTES), ("gather_gemm", 1000), ("fused", 1000), ("pairs", 1000),  # 1 block; 2-row blocks
 ])
 def test_sparse_conv_op_gradcheck_determinism_and_opcheck(device, algorithm, block_bytes, monkeypatch):
     """Cout = 3 also checks the fused kernel's padding to 4 output channels per thread."""
@@ -165,21 +165,24 @@ def test_index_maps_match_their_references(device, shape, kernel, stride, paddin
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 def test_fused_and_gather_gemm_agree(device, dtype):
-    """The Warp gather_conv kernel and the gather + GEMM path give the same convolution and feature gradient
-    (float32 accumulation in both for half inputs); 'auto' picks fused on CUDA, gather_gemm on CPU."""
+    """The Warp gather_conv kernel, the per-offset pairs and the gather + GEMM path give the same convolution and
+    feature gradient (float32 accumulation for half inputs); 'auto' picks fused on CUDA for these channels (8 -> 16),
+    pairs on CPU."""
     x = random_sparse(device, shape=(12, 10, 8), c=8, density=0.3, seed=7, dtype=dtype)
     kmap = sparse_ops.kernel_map(x.indices, x.spatial_shape, x.indices, 3, 1, 1)
     weight = torch.randn((16, 27, 8), device=device).to(dtype) * 0.2
     outs = {}
-    for algorithm in ("fused", "gather_gemm"):
+    for algorithm in ("fused", "pairs", "gather_gemm"):
         feats = x.features.clone().requires_grad_(True)
         out = sparse_ops.sparse_conv(feats, weight, kmap, algorithm)
         out.float().square().sum().backward()
         outs[algorithm] = (out.float(), feats.grad.float())
-    tol = {"rtol": 1e-5, "atol": 1e-5} if dtype == torch.float32 else {"rtol": 2e-2, "atol": 5e-2}
-    for a, b in zip(outs["fused"], outs["gather_gemm"]):
-        torch.testing.assert_close(a, b, **tol)
+    # pairs rounds each offset's half GEMM result before its float32 sum: a few bf16 ulps at |values| ~ 5
+    tol = {"rtol": 1e-5, "atol": 1e-5} if dtype == torch.float32 else {"rtol": 2e-2, "atol": 1e-1}
+    for other in ("fused", "pairs"):
+        for a, b in zip(outs[other], outs["gather_gemm"]):
+            torch.testing.assert_close(a, b, **tol)
     auto = sparse_ops.sparse_conv(x.features, weight, kmap)
-    assert torch.equal(auto.float(), outs["fused" if device.type == "cuda" else "gather_gemm"][0])
+    assert torch.equal(auto.float(), outs["fused" if device.type == "cuda" else "pairs"][0])
     with pytest.raises(ValueError, match="algorithm must be one of"):
         sparse_ops.sparse_conv(x.features, weight, kmap, "winograd")

@@ -171,10 +171,15 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
 
             * ``"fused"``: the Warp kernel ``gather_conv``, one thread per (output site, 4 output
               channels) summing its K inputs straight from ``features`` (nothing materialised);
+            * ``"pairs"``: per offset k, the active (input, output) pairs only: one gather, one torch
+              GEMM with weight[:, k] (tensor cores) and an ``index_add_`` into the outputs; an output
+              gets at most one row per offset, and offsets are added in order, so no two additions
+              race (half inputs: each offset's GEMM result is rounded to their dtype, then
+              accumulated in float32);
             * ``"gather_gemm"``: the K inputs of each output row gathered into [rows, K * Cin] blocks
-              (at most BLOCK_BYTES each), one torch GEMM per block;
-            * ``"auto"`` (default): ``fused`` on CUDA, ``gather_gemm`` on CPU (Warp runs CPU kernels
-              on one thread; torch's GEMM uses every core).
+              (at most BLOCK_BYTES each, zeros for inactive taps), one torch GEMM per block;
+            * ``"auto"`` (default): on CUDA ``fused`` while Cin * Cout <= FUSED_MAX_MACS, else ``pairs``;
+              on CPU ``pairs`` (Warp runs CPU kernels on one thread; torch's GEMM uses every core).
 
     Returns:
         [M_out, Cout] in features' dtype (the autocast dtype under autocast; float32 accumulation for
@@ -191,14 +196,19 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
     if algorithm not in ALGORITHMS:
         raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
     device = features.device.type
-    if algorithm == "auto":
-        algorithm = "fused" if device == "cuda" else "gather_gemm"
+    if _mode.reference():  # gather + GEMM is plain torch: the reference of the fused kernel
+        algorithm = "gather_gemm"
+    elif algorithm == "auto" and device == "cuda":
+        algorithm = "fused" if weight.shape[0] * weight.shape[2] <= FUSED_MAX_MACS else "pairs"
+    elif algorithm == "auto":
+        algorithm = "pairs"
     if torch.is_autocast_enabled(device):  # a custom op is not cast by autocast: take its dtype here
         features = features.to(torch.get_autocast_dtype(device))
     return torch.ops.attbev.sparse_conv(features.contiguous(), weight.to(features.dtype), kmap.contiguous(), algorithm)
 
 
-ALGORITHMS = ("auto", "fused", "gather_gemm")
+ALGORITHMS = ("auto", "fused", "pairs", "gather_gemm")
+FUSED_MAX_MACS = 32 * 32  # "auto" on CUDA: the fused kernel up to this Cin * Cout, pairs above (H100, bench/RESULTS.md)
 
 
 BLOCK_BYTES = 64 << 20  # gathered input columns per GEMM block (memory bound of one convolution)
@@ -241,10 +251,33 @@ def _gather_conv(x: Tensor, weight: Tensor, index: Tensor) -> Tensor:
     return out[:, :cout].contiguous() if cout % 4 else out
 
 
+def _pairs(index: Tensor) -> list[tuple[int, Tensor, Tensor]]:
+    """(k, outputs j, inputs index[k, j]) of the active pairs of each offset k that has any (two host syncs)."""
+    k, j = (index >= 0).nonzero(as_tuple=True)  # row-major: grouped by k, j ascending
+    src = index[k, j].long()
+    groups, start = [], 0
+    for kk, n in enumerate(torch.bincount(k, minlength=index.shape[0]).tolist()):
+        if n:
+            groups.append((kk, j[start:start + n], src[start:start + n]))
+        start += n
+    return groups
+
+
+def _pair_conv(x: Tensor, weight: Tensor, index: Tensor) -> Tensor:
+    """out[j] = sum_k x[index[k, j]] @ weight[k] over the active pairs, offset by offset (see sparse_conv)."""
+    acc = torch.float32 if x.dtype in (torch.float16, torch.bfloat16) else x.dtype
+    out = x.new_zeros((index.shape[1], weight.shape[2]), dtype=acc)
+    for k, rows, src in _pairs(index):
+        out.index_add_(0, rows, (x[src] @ weight[k]).to(acc))
+    return out.to(x.dtype)
+
+
 def _convolve(x: Tensor, weight: Tensor, index: Tensor, algorithm: str) -> Tensor:
     """out[j] = sum_k x[index[k, j]] @ weight[k] for weight [K, C, Cout], by ``algorithm`` (see sparse_conv)."""
     if algorithm == "fused":
         return _gather_conv(x, weight, index)
+    if algorithm == "pairs":
+        return _pair_conv(x, weight, index)
     return _conv_through(x, weight.reshape(-1, weight.shape[2]), index)
 
 
@@ -274,17 +307,34 @@ def _sparse_conv_setup(ctx, inputs, output):
 
 def _sparse_conv_backward(ctx, grad_out):
     features, weight, kmap = ctx.saved_tensors
-    cout, k, cin = weight.shape
     grad_out = grad_out.to(features.dtype).contiguous()
     # d features: the transposed map gathers output gradients per input (no scatter-add).
     tmap = transpose_kernel_map(kmap, features.shape[0])
     grad_features = torch.ops.attbev.sparse_conv(grad_out, weight.permute(2, 1, 0), tmap, ctx.algorithm)
+    grad_weight = torch.ops.attbev.sparse_conv_weight_grad(features, grad_out, kmap, ctx.algorithm)
+    return grad_features, grad_weight.to(weight.dtype), None, None
+
+
+@torch.library.custom_op("attbev::sparse_conv_weight_grad", mutates_args=())
+def _weight_grad_op(features: Tensor, grad_out: Tensor, kmap: Tensor, algorithm: str) -> Tensor:
+    """d weight [Cout, K, Cin] of sparse_conv, in features' dtype."""
+    k, cin, cout = kmap.shape[0], features.shape[1], grad_out.shape[1]
+    if algorithm == "pairs":  # d weight[:, k] = grad_out[outputs]^T @ features[inputs] over offset k's pairs
+        grad_weight = features.new_zeros((cout, k, cin))
+        for kk, rows, src in _pairs(kmap):
+            grad_weight[:, kk] = grad_out[rows].T @ features[src]
+        return grad_weight
     # d weight = grad_out^T @ columns, summed over the same row blocks in order.
     padded = _padded(features)
-    grad_weight = weight.new_zeros((cout, k * cin))
+    grad_weight = features.new_zeros((cout, k * cin))
     for i, j in _blocks(features, kmap):
         grad_weight = grad_weight + grad_out[i:j].T @ _columns(padded, kmap, i, j)
-    return grad_features, grad_weight.view(cout, k, cin), None, None
+    return grad_weight.view(cout, k, cin)
+
+
+@_weight_grad_op.register_fake
+def _(features, grad_out, kmap, algorithm):
+    return features.new_empty((grad_out.shape[1], kmap.shape[0], features.shape[1]))
 
 
 _sparse_conv_op.register_autograd(_sparse_conv_backward, setup_context=_sparse_conv_setup)

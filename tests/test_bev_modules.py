@@ -104,6 +104,27 @@ def test_swin_shift_mask_regions():
     assert ShiftWindowMSA(6, 3, 7, 0).attention_mask(14, 14, "cpu") is None
 
 
+def test_window_attention_is_mmdets_formula():
+    """WindowMSA (one fused scaled_dot_product_attention) = mmdet's explicit softmax(q k^T * scale + bias + mask) v,
+    with and without the shift mask, in float64."""
+    torch.manual_seed(0)
+    attn = ShiftWindowMSA(dims=12, heads=3, window=7, shift=3).double()
+    msa = attn.w_msa
+    torch.nn.init.normal_(msa.relative_position_bias_table)
+    mask = attn.attention_mask(14, 14, "cpu").double()
+    x = torch.randn(2 * mask.shape[0], 49, 12, dtype=torch.float64)
+    for m in (None, mask):
+        b, n, c = x.shape
+        q, k, v = msa.qkv(x).reshape(b, n, 3, 3, c // 3).permute(2, 0, 3, 1, 4)
+        logits = (q * msa.scale) @ k.transpose(-2, -1)
+        bias = msa.relative_position_bias_table[msa.relative_position_index.view(-1)].view(n, n, -1)
+        logits = logits + bias.permute(2, 0, 1)[None]
+        if m is not None:
+            logits = (logits.view(b // m.shape[0], m.shape[0], 3, n, n) + m[None, :, None]).view(-1, 3, n, n)
+        want = msa.proj((logits.softmax(-1) @ v).transpose(1, 2).reshape(b, n, c))
+        torch.testing.assert_close(msa(x, m), want)
+
+
 def test_swin_pads_odd_sizes():
     swin = SwinTransformer(depths=(2, 2), num_heads=(3, 6), out_indices=(0, 1)).eval()
     with torch.no_grad():

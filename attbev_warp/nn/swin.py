@@ -36,13 +36,14 @@ class WindowMSA(nn.Module):
     def forward(self, x: Tensor, mask: Tensor | None) -> Tensor:
         b, n, c = x.shape
         q, k, v = self.qkv(x).reshape(b, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
-        attn = (q * self.scale) @ k.transpose(-2, -1)
-        bias = self.relative_position_bias_table[self.relative_position_index.view(-1)].view(n, n, -1)
-        attn = attn + bias.permute(2, 0, 1)[None]
-        if mask is not None:
+        bias = self.relative_position_bias_table[self.relative_position_index.view(-1)].view(n, n, -1).permute(2, 0, 1)
+        if mask is not None:  # the shift mask of each window: q, k, v as [images, windows, heads, n, d]
             windows = mask.shape[0]
-            attn = (attn.view(b // windows, windows, self.heads, n, n) + mask[None, :, None]).view(-1, self.heads, n, n)
-        return self.proj((attn.softmax(dim=-1) @ v).transpose(1, 2).reshape(b, n, c))
+            bias = bias[None] + mask[:, None]
+            q, k, v = (t.reshape(b // windows, windows, self.heads, n, -1) for t in (q, k, v))
+        # softmax(q k^T * scale + bias + mask) v in one fused kernel (mmdet's math, without the [.., n, n] temporaries)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias.to(q.dtype), scale=self.scale)
+        return self.proj(out.reshape(b, self.heads, n, -1).transpose(1, 2).reshape(b, n, c))
 
 
 class ShiftWindowMSA(nn.Module):

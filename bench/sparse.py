@@ -28,6 +28,7 @@ def cases(device: torch.device) -> list[Case]:
     weight = subm.weight.permute(0, 4, 1, 2, 3)
     size = f"{m // 1000}k sites"
     kmap = sparse_ops.kernel_map(coords, SHAPE, coords, 3, 1, 1)
+    pairs = sparse_ops.kernel_pairs(kmap)  # built once per map, as the layers do
     w = subm.weight.detach().reshape(16, 27, 16)
     wide = {c: (torch.randn((m, c), device=device), torch.randn((c, 27, c), device=device) * 0.02) for c in (16, 64, 128)}
     return [
@@ -35,7 +36,7 @@ def cases(device: torch.device) -> list[Case]:
         Case("SubMConv3d 16->16", size, lambda: subm(x16), None),
         Case("sparse_conv 16->16 subm3 fused (vs gather_gemm)", size, lambda: sparse_ops.sparse_conv(x16.features, w, kmap, "fused"),
              lambda: sparse_ops.sparse_conv(x16.features, w, kmap, "gather_gemm")),
-        *[Case(f"sparse_conv {c}->{c} subm3 pairs (vs fused)", size, lambda x=x, w=w: sparse_ops.sparse_conv(x, w, kmap, "pairs"),
+        *[Case(f"sparse_conv {c}->{c} subm3 pairs (vs fused)", size, lambda x=x, w=w: sparse_ops.sparse_conv(x, w, kmap, "pairs", pairs),
                lambda x=x, w=w: sparse_ops.sparse_conv(x, w, kmap, "fused")) for c, (x, w) in wide.items()],
         Case("SubMConv3d 16->16 (vs dense)", f"{small.shape[0]} sites, 128x128x41",
              lambda: subm(xs), lambda: F.conv3d(dense, weight, padding=1)),

@@ -58,13 +58,17 @@ def test_gradients_match_dense(device):
         torch.testing.assert_close(a, b)
 
 
-def test_indice_key_reuses_maps():
+def test_indice_key_reuses_maps_and_pairs(monkeypatch):
     x = random_sparse("cpu")
     a, b = SubMConv3d(3, 3, 3, indice_key="subm1").double(), SubMConv3d(3, 3, 3, indice_key="subm1").double()
+    built = []
+    monkeypatch.setattr(sparse_ops, "kernel_pairs", lambda kmap, f=sparse_ops.kernel_pairs: built.append(1) or f(kmap))
     y = a(x)
     assert len(x.indice_dict) == 1
-    b(y)
+    z = b(y)
     assert len(y.indice_dict) == 1 and y.indice_dict is x.indice_dict
+    assert len(built) == 1  # the CPU default algorithm (pairs) builds the pairs once for both layers
+    torch.testing.assert_close(z.features, b(a(random_sparse("cpu"))).features)  # the same without a shared cache
 
 
 def test_kernel_map_bad_input():
@@ -137,7 +141,11 @@ def test_sparse_conv_op_gradcheck_determinism_and_opcheck(device, algorithm, blo
     assert torch.autograd.gradcheck(conv, (feats, weight))
     runs = [torch.autograd.grad(conv(feats, weight).square().sum(), (feats, weight)) for _ in range(2)]
     assert all(torch.equal(a, b) for a, b in zip(*runs))
-    torch.library.opcheck(torch.ops.attbev.sparse_conv, (feats, weight, kmap, algorithm))
+    if algorithm == "pairs":
+        pairs = sparse_ops.kernel_pairs(kmap)
+        torch.library.opcheck(torch.ops.attbev.sparse_conv_pairs, (feats, weight, *pairs, kmap.shape[1]))
+    else:
+        torch.library.opcheck(torch.ops.attbev.sparse_conv, (feats, weight, kmap, algorithm))
     with pytest.raises(ValueError, match="weight must be"):
         sparse_ops.sparse_conv(feats, weight[:, :26], kmap)
 

@@ -1,9 +1,9 @@
 """Sparse 3D convolution (spconv-like API) on Warp kernel maps and torch GEMMs.
 
-Convolution is output-stationary (``attbev_warp.ops.sparse.sparse_conv``): each output row
-gathers its K input rows through the kernel map (zeros where none is active) and one GEMM
-with the [K * Cin, Cout] weight sums them; the backward does the same through the transposed
-map. No scatter-add anywhere, so outputs and gradients are bit-identical run to run.
+Convolution is ``attbev_warp.ops.sparse.sparse_conv`` (its ``algorithm="auto"``: a fused Warp
+kernel for narrow layers on CUDA, per-offset GEMMs over the active pairs otherwise); kernel maps
+and pairs are built once per ``indice_key``. Every algorithm sums in a fixed order with no racing
+additions, so outputs and gradients are bit-identical run to run.
 """
 
 from __future__ import annotations
@@ -79,24 +79,32 @@ class _SparseConv(nn.Module):
         fan_in = in_channels * self.kernel_size[0] * self.kernel_size[1] * self.kernel_size[2]
         nn.init.uniform_(self.weight, -fan_in**-0.5, fan_in**-0.5)
 
-    def _sites(self, x: SparseTensor) -> tuple[Tensor, list[int], Tensor]:
+    def _sites(self, x: SparseTensor) -> list:
+        """[out_coords, out_shape, kmap, pairs or None], shared by the layers of one ``indice_key`` (the pairs are
+        built once, by the first of them that convolves with the ``pairs`` algorithm)."""
         key = (self.indice_key, self.subm, tuple(self.kernel_size), tuple(self.stride), tuple(self.padding))
-        if self.indice_key is not None and key in x.indice_dict:
-            return x.indice_dict[key]
-        if self.subm:
-            out_coords, out_shape = x.indices, x.spatial_shape
-        else:
-            out_coords, out_shape = sparse_ops.output_sites(x.indices, x.spatial_shape, self.kernel_size, self.stride, self.padding)
-        kmap = sparse_ops.kernel_map(x.indices, x.spatial_shape, out_coords, self.kernel_size, self.stride, self.padding)
-        if self.indice_key is not None:
-            x.indice_dict[key] = (out_coords, out_shape, kmap)
-        return out_coords, out_shape, kmap
+        entry = x.indice_dict.get(key) if self.indice_key is not None else None
+        if entry is None:
+            if self.subm:
+                out_coords, out_shape = x.indices, x.spatial_shape
+            else:
+                out_coords, out_shape = sparse_ops.output_sites(x.indices, x.spatial_shape, self.kernel_size, self.stride,
+                                                                self.padding)
+            kmap = sparse_ops.kernel_map(x.indices, x.spatial_shape, out_coords, self.kernel_size, self.stride, self.padding)
+            entry = [out_coords, out_shape, kmap, None]
+            if self.indice_key is not None:
+                x.indice_dict[key] = entry
+        algorithm = sparse_ops.resolve_algorithm("auto", x.features.device.type, self.in_channels, self.out_channels)
+        if algorithm == "pairs" and entry[3] is None:
+            entry[3] = sparse_ops.kernel_pairs(entry[2])
+        return entry
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         if x.features.shape[1] != self.in_channels:
             raise ValueError(f"{type(self).__name__}: features must have {self.in_channels} channels, got {x.features.shape[1]}")
-        out_coords, out_shape, kmap = self._sites(x)
-        out = sparse_ops.sparse_conv(x.features, self.weight.reshape(self.out_channels, -1, self.in_channels), kmap)
+        out_coords, out_shape, kmap, pairs = self._sites(x)
+        out = sparse_ops.sparse_conv(x.features, self.weight.reshape(self.out_channels, -1, self.in_channels), kmap,
+                                     pairs=pairs)
         if self.bias is not None:
             out = out + self.bias.to(out.dtype)
         return SparseTensor(out, out_coords, out_shape, x.batch_size, x.indice_dict, check=False)

@@ -8,7 +8,7 @@ kernel map ``[K, M_out]`` holds, for every output site j and offset k, the input
 
 from __future__ import annotations
 
-from typing import List, Sequence
+from typing import List, NamedTuple, Sequence
 
 import torch
 import warp as wp
@@ -160,26 +160,61 @@ def kernel_map_reference(in_coords: Tensor, in_shape: Sequence[int], out_coords:
     return torch.where(found, order[pos], -1).T.contiguous().int()
 
 
-def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str = "auto") -> Tensor:
+class KernelPairs(NamedTuple):
+    """The active (output, input) pairs of a kernel map, grouped by offset (k ascending, then output):
+    ``outputs``, ``inputs`` int64 [P]; ``counts[k]`` = number of pairs of offset k. See :func:`kernel_pairs`."""
+
+    outputs: Tensor
+    inputs: Tensor
+    counts: List[int]
+
+
+def kernel_pairs(kmap: Tensor) -> KernelPairs:
+    """The pairs of ``kmap`` (int32 [K, M_out]) for ``sparse_conv(algorithm="pairs")``. Two host syncs: build them
+    once per kernel map (the sparse layers do, per ``indice_key``) and pass them to every convolution on it."""
+    _checks.tensor("kmap", kmap, ndim=2, dtypes=(torch.int32,))
+    k, j = (kmap >= 0).nonzero(as_tuple=True)  # row-major: grouped by k, outputs ascending
+    return KernelPairs(j, kmap[k, j].long(), torch.bincount(k, minlength=kmap.shape[0]).tolist())
+
+
+ALGORITHMS = ("auto", "fused", "pairs", "gather_gemm")
+FUSED_MAX_MACS = 64 * 64  # "auto" on CUDA: the fused kernel up to this Cin * Cout, pairs above (H100: bench/RESULTS.md)
+
+
+def resolve_algorithm(algorithm: str, device_type: str, in_channels: int, out_channels: int) -> str:
+    """The algorithm ``sparse_conv`` runs for ``algorithm`` (see there) on this device and channel counts."""
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
+    if _mode.reference():  # gather + GEMM is plain torch on the kernel map: the reference of the others
+        return "gather_gemm"
+    if algorithm != "auto":
+        return algorithm
+    if device_type == "cuda":
+        return "fused" if in_channels * out_channels <= FUSED_MAX_MACS else "pairs"
+    return "pairs"
+
+
+def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str = "auto",
+                pairs: KernelPairs | None = None) -> Tensor:
     """Convolve active sites through a kernel map: ``out[j] = sum_k features[kmap[k, j]] @ weight[:, k].T``.
 
     Args:
         features: [M_in, Cin] float; weight: [Cout, K, Cin]; kmap: int32 [K, M_out] (-1: no input).
-        algorithm: how the output and the feature gradient are computed (the weight gradient is always
-            ``gather_gemm``); all are output-stationary, with no scatter-add, so results are bit-identical
-            run to run:
+        algorithm: how it is computed; every one sums in a fixed order with no racing additions, so
+            outputs and gradients are bit-identical run to run:
 
             * ``"fused"``: the Warp kernel ``gather_conv``, one thread per (output site, 4 output
               channels) summing its K inputs straight from ``features`` (nothing materialised);
             * ``"pairs"``: per offset k, the active (input, output) pairs only: one gather, one torch
               GEMM with weight[:, k] (tensor cores) and an ``index_add_`` into the outputs; an output
-              gets at most one row per offset, and offsets are added in order, so no two additions
-              race (half inputs: each offset's GEMM result is rounded to their dtype, then
-              accumulated in float32);
+              gets at most one row per offset and offsets are added in order (half inputs: each
+              offset's GEMM result is rounded to their dtype, then accumulated in float32). The
+              backward runs the same pairs the other way (no transposed map);
             * ``"gather_gemm"``: the K inputs of each output row gathered into [rows, K * Cin] blocks
               (at most BLOCK_BYTES each, zeros for inactive taps), one torch GEMM per block;
             * ``"auto"`` (default): on CUDA ``fused`` while Cin * Cout <= FUSED_MAX_MACS, else ``pairs``;
               on CPU ``pairs`` (Warp runs CPU kernels on one thread; torch's GEMM uses every core).
+        pairs: :func:`kernel_pairs` of ``kmap``, for ``pairs`` (built here when None).
 
     Returns:
         [M_out, Cout] in features' dtype (the autocast dtype under autocast; float32 accumulation for
@@ -193,22 +228,15 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
             f"weight must be [Cout, K, Cin] with K = kmap.shape[0] = {kmap.shape[0]} and Cin = features.shape[1] = "
             f"{features.shape[1]}, got {list(weight.shape)}"
         )
-    if algorithm not in ALGORITHMS:
-        raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
     device = features.device.type
-    if _mode.reference():  # gather + GEMM is plain torch: the reference of the fused kernel
-        algorithm = "gather_gemm"
-    elif algorithm == "auto" and device == "cuda":
-        algorithm = "fused" if weight.shape[0] * weight.shape[2] <= FUSED_MAX_MACS else "pairs"
-    elif algorithm == "auto":
-        algorithm = "pairs"
+    algorithm = resolve_algorithm(algorithm, device, weight.shape[2], weight.shape[0])
     if torch.is_autocast_enabled(device):  # a custom op is not cast by autocast: take its dtype here
         features = features.to(torch.get_autocast_dtype(device))
-    return torch.ops.attbev.sparse_conv(features.contiguous(), weight.to(features.dtype), kmap.contiguous(), algorithm)
-
-
-ALGORITHMS = ("auto", "fused", "pairs", "gather_gemm")
-FUSED_MAX_MACS = 32 * 32  # "auto" on CUDA: the fused kernel up to this Cin * Cout, pairs above (H100, bench/RESULTS.md)
+    features, weight = features.contiguous(), weight.to(features.dtype)
+    if algorithm == "pairs":
+        pairs = kernel_pairs(kmap) if pairs is None else pairs
+        return torch.ops.attbev.sparse_conv_pairs(features, weight, pairs.outputs, pairs.inputs, pairs.counts, kmap.shape[1])
+    return torch.ops.attbev.sparse_conv(features, weight, kmap.contiguous(), algorithm)
 
 
 BLOCK_BYTES = 64 << 20  # gathered input columns per GEMM block (memory bound of one convolution)
@@ -251,33 +279,10 @@ def _gather_conv(x: Tensor, weight: Tensor, index: Tensor) -> Tensor:
     return out[:, :cout].contiguous() if cout % 4 else out
 
 
-def _pairs(index: Tensor) -> list[tuple[int, Tensor, Tensor]]:
-    """(k, outputs j, inputs index[k, j]) of the active pairs of each offset k that has any (two host syncs)."""
-    k, j = (index >= 0).nonzero(as_tuple=True)  # row-major: grouped by k, j ascending
-    src = index[k, j].long()
-    groups, start = [], 0
-    for kk, n in enumerate(torch.bincount(k, minlength=index.shape[0]).tolist()):
-        if n:
-            groups.append((kk, j[start:start + n], src[start:start + n]))
-        start += n
-    return groups
-
-
-def _pair_conv(x: Tensor, weight: Tensor, index: Tensor) -> Tensor:
-    """out[j] = sum_k x[index[k, j]] @ weight[k] over the active pairs, offset by offset (see sparse_conv)."""
-    acc = torch.float32 if x.dtype in (torch.float16, torch.bfloat16) else x.dtype
-    out = x.new_zeros((index.shape[1], weight.shape[2]), dtype=acc)
-    for k, rows, src in _pairs(index):
-        out.index_add_(0, rows, (x[src] @ weight[k]).to(acc))
-    return out.to(x.dtype)
-
-
 def _convolve(x: Tensor, weight: Tensor, index: Tensor, algorithm: str) -> Tensor:
     """out[j] = sum_k x[index[k, j]] @ weight[k] for weight [K, C, Cout], by ``algorithm`` (see sparse_conv)."""
     if algorithm == "fused":
         return _gather_conv(x, weight, index)
-    if algorithm == "pairs":
-        return _pair_conv(x, weight, index)
     return _conv_through(x, weight.reshape(-1, weight.shape[2]), index)
 
 
@@ -311,20 +316,14 @@ def _sparse_conv_backward(ctx, grad_out):
     # d features: the transposed map gathers output gradients per input (no scatter-add).
     tmap = transpose_kernel_map(kmap, features.shape[0])
     grad_features = torch.ops.attbev.sparse_conv(grad_out, weight.permute(2, 1, 0), tmap, ctx.algorithm)
-    grad_weight = torch.ops.attbev.sparse_conv_weight_grad(features, grad_out, kmap, ctx.algorithm)
+    grad_weight = torch.ops.attbev.sparse_conv_weight_grad(features, grad_out, kmap)
     return grad_features, grad_weight.to(weight.dtype), None, None
 
 
 @torch.library.custom_op("attbev::sparse_conv_weight_grad", mutates_args=())
-def _weight_grad_op(features: Tensor, grad_out: Tensor, kmap: Tensor, algorithm: str) -> Tensor:
-    """d weight [Cout, K, Cin] of sparse_conv, in features' dtype."""
+def _weight_grad_op(features: Tensor, grad_out: Tensor, kmap: Tensor) -> Tensor:
+    """d weight [Cout, K, Cin] of sparse_conv = grad_out^T @ columns, summed over the row blocks in order."""
     k, cin, cout = kmap.shape[0], features.shape[1], grad_out.shape[1]
-    if algorithm == "pairs":  # d weight[:, k] = grad_out[outputs]^T @ features[inputs] over offset k's pairs
-        grad_weight = features.new_zeros((cout, k, cin))
-        for kk, rows, src in _pairs(kmap):
-            grad_weight[:, kk] = grad_out[rows].T @ features[src]
-        return grad_weight
-    # d weight = grad_out^T @ columns, summed over the same row blocks in order.
     padded = _padded(features)
     grad_weight = features.new_zeros((cout, k * cin))
     for i, j in _blocks(features, kmap):
@@ -333,8 +332,51 @@ def _weight_grad_op(features: Tensor, grad_out: Tensor, kmap: Tensor, algorithm:
 
 
 @_weight_grad_op.register_fake
-def _(features, grad_out, kmap, algorithm):
+def _(features, grad_out, kmap):
     return features.new_empty((grad_out.shape[1], kmap.shape[0], features.shape[1]))
 
 
 _sparse_conv_op.register_autograd(_sparse_conv_backward, setup_context=_sparse_conv_setup)
+
+
+def _groups(counts: List[int]):
+    """(k, start, stop) of each offset's slice of the pairs."""
+    start = 0
+    for k, n in enumerate(counts):
+        yield k, start, start + n
+        start += n
+
+
+@torch.library.custom_op("attbev::sparse_conv_pairs", mutates_args=())
+def _sparse_conv_pairs_op(features: Tensor, weight: Tensor, outputs: Tensor, inputs: Tensor, counts: List[int],
+                          num_outputs: int) -> Tensor:
+    """out[outputs[p]] += features[inputs[p]] @ weight[:, k].T for the pairs p of each offset k, k in order."""
+    acc = torch.float32 if features.dtype in (torch.float16, torch.bfloat16) else features.dtype
+    out = features.new_zeros((num_outputs, weight.shape[0]), dtype=acc)
+    for k, i, j in _groups(counts):
+        if j > i:  # one row per output per offset: the additions of one index_add_ never meet
+            out.index_add_(0, outputs[i:j], (features[inputs[i:j]] @ weight[:, k].T).to(acc))
+    return out.to(features.dtype)
+
+
+@_sparse_conv_pairs_op.register_fake
+def _(features, weight, outputs, inputs, counts, num_outputs):
+    return features.new_empty((num_outputs, weight.shape[0]))
+
+
+def _pairs_setup(ctx, inputs, output):
+    features, weight, outputs, pair_inputs, ctx.counts, _ = inputs
+    ctx.save_for_backward(features, weight, outputs, pair_inputs)
+
+
+def _pairs_backward(ctx, grad_out):
+    features, weight, outputs, inputs = ctx.saved_tensors
+    grad_out = grad_out.to(features.dtype).contiguous()
+    # The same pairs the other way: d features[inputs[p]] += grad_out[outputs[p]] @ weight[:, k].
+    grad_features = torch.ops.attbev.sparse_conv_pairs(grad_out, weight.transpose(0, 2), inputs, outputs, ctx.counts,
+                                                       features.shape[0])
+    grad_weight = torch.stack([grad_out[outputs[i:j]].T @ features[inputs[i:j]] for _, i, j in _groups(ctx.counts)], 1)
+    return grad_features, grad_weight.to(weight.dtype), None, None, None, None
+
+
+_sparse_conv_pairs_op.register_autograd(_pairs_backward, setup_context=_pairs_setup)

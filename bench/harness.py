@@ -102,6 +102,24 @@ def peak_memory(fn: Callable[[], Any], device: torch.device) -> float:
 UNITS = {"wall": "us", "gpu": "us", "kernels": "us", "memory": "MB"}
 
 
+def steps(fn: Callable[[], Any], device: torch.device, iters: int, warmup: int) -> tuple[float, float]:
+    """Whole-step timing (model and training benches): median ms of ``iters`` synchronised calls after ``warmup``
+    calls, and the peak GPU memory over the timed calls in MB (everything allocated, weights included; nan on CPU)."""
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append((time.perf_counter() - t0) * 1e3)
+    peak = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else float("nan")
+    return statistics.median(times), peak
+
+
 def run(cases: list[Case], device: torch.device, iters: int, warmup: int = 3) -> list[dict]:
     """Time every case; one row per (case, metric)."""
     rows = []

@@ -20,11 +20,11 @@ from __future__ import annotations
 import contextlib
 import json
 import statistics
-import time
 
 import torch
 
 from attbev_warp import ops
+from attbev_warp.bench import harness
 from attbev_warp.data import sample
 from attbev_warp.models import StageTimer, build_model
 from attbev_warp.testing import sweeps_cloud
@@ -56,29 +56,14 @@ def run(model, batch: dict, device: torch.device, amp: str, reference: bool, ite
                 on_device = to_device(batch, device)
             return model.predict(on_device, timer)
 
-    def sync():
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-
-    for _ in range(warmup):
-        call()
-    sync()
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    times = []
-    for _ in range(iters):
-        t0 = time.perf_counter()
-        call()
-        sync()
-        times.append((time.perf_counter() - t0) * 1e3)
-    peak = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else float("nan")
+    ms, peak = harness.steps(call, device, iters, warmup)
     stages: dict[str, list[float]] = {}
     for _ in range(max(1, min(iters, 5))):
         timer = StageTimer(device)
         call(timer)
         for name, seconds in timer.times.items():
             stages.setdefault(name, []).append(seconds * 1e3)
-    return {"ms": statistics.median(times), "peak_mb": peak,
+    return {"ms": ms, "peak_mb": peak,
             "stages_ms": {k: statistics.median(v) for k, v in stages.items()}}
 
 

@@ -10,11 +10,11 @@ after two warm-up steps.
 
 from __future__ import annotations
 
-import statistics
 import time
 
 import torch
 
+from attbev_warp.bench import harness
 from attbev_warp.data import sample
 from attbev_warp.data.infos import InfoPklDataset, collate
 from attbev_warp.models import build_model
@@ -70,23 +70,7 @@ def step_time(preset: str, batch: int, amp: str, device: torch.device, iters: in
         scaler.step(optimizer)
         scaler.update()
 
-    def sync():
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-
-    for _ in range(2):
-        step()
-    sync()
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
-    times = []
-    for _ in range(iters):
-        t0 = time.perf_counter()
-        step()
-        sync()
-        times.append((time.perf_counter() - t0) * 1e3)
-    peak = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else float("nan")
-    return statistics.median(times), peak
+    return harness.steps(step, device, iters, warmup=2)
 
 
 def main(args) -> int:

@@ -16,6 +16,11 @@ INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
 MAX_PACKED_KEYS = 1 << 62
 
 
+def accumulator_dtype(dtype: torch.dtype) -> torch.dtype:
+    """What sums of ``dtype`` values are kept in: float32 for the half types (and float32), float64 for float64."""
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
 def full_precision(like: torch.Tensor):
     """A context without autocast on like's device: the matrix math that feeds kernels stays float32."""
     return torch.autocast(like.device.type, enabled=False)

@@ -31,11 +31,6 @@ class ChannelPool(NamedTuple):
     max: Tensor
 
 
-def _acc_dtype(x: Tensor) -> torch.dtype:
-    """Accumulators and scales: float32 for the half types, else x's dtype."""
-    return torch.float64 if x.dtype == torch.float64 else torch.float32
-
-
 def _check_map(x) -> None:
     _checks.tensor("x", x, ndim=4, dtypes=_checks.FLOAT_DTYPES)
 
@@ -94,7 +89,7 @@ def _channel_pool_op(x: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         return avg, mx, arg
 
     def partials(n):  # (sum, max, arg-max) per (row, lane)
-        acc = dict(dtype=_acc_dtype(x), device=x.device)
+        acc = dict(dtype=_checks.accumulator_dtype(x.dtype), device=x.device)
         return torch.empty((rows, n), **acc), torch.empty((rows, n), **acc), torch.empty((rows, n), dtype=torch.int32, device=x.device)
 
     wt = _warp.wp_dtype(x.dtype)
@@ -119,7 +114,7 @@ def _(x):
 def _channel_pool_backward_op(grad_avg: Tensor, grad_max: Tensor, arg: Tensor, hw: int) -> Tensor:
     b, c = arg.shape
     grad_x = grad_avg.new_empty((b, c, hw))
-    acc = _acc_dtype(grad_avg)
+    acc = _checks.accumulator_dtype(grad_avg.dtype)
     with _warp.stream_scope(grad_avg):
         _warp.launch(
             K.CHANNEL_POOL_BACKWARD[_warp.wp_dtype(grad_avg.dtype)],
@@ -169,13 +164,13 @@ def spatial_pool(x: Tensor, channel_scale: Optional[Tensor] = None) -> Tensor:
     _check_map(x)
     if channel_scale is not None:
         _check_scale("channel_scale", channel_scale, tuple(x.shape[:2]), x)
-        channel_scale = channel_scale.to(_acc_dtype(x)).contiguous()
+        channel_scale = channel_scale.to(_checks.accumulator_dtype(x.dtype)).contiguous()
     out, _ = torch.ops.attbev.spatial_pool(x.contiguous(), channel_scale)
     return out
 
 
 def _no_scale(x: Tensor) -> Tensor:
-    return torch.empty((0, x.shape[1]), dtype=_acc_dtype(x), device=x.device)
+    return torch.empty((0, x.shape[1]), dtype=_checks.accumulator_dtype(x.dtype), device=x.device)
 
 
 @torch.library.custom_op("attbev::spatial_pool", mutates_args=())
@@ -189,7 +184,7 @@ def _spatial_pool_op(x: Tensor, channel_scale: Optional[Tensor]) -> Tuple[Tensor
         return out, arg
     scale = _no_scale(x) if channel_scale is None else channel_scale
     groups, size = _groups(b, c, hw)
-    acc = dict(dtype=_acc_dtype(x), device=x.device)
+    acc = dict(dtype=_checks.accumulator_dtype(x.dtype), device=x.device)
     part = (torch.empty((b, groups, hw), **acc), torch.empty((b, groups, hw), **acc),
             torch.empty((b, groups, hw), dtype=torch.int32, device=x.device))
     wt = _warp.wp_dtype(x.dtype)
@@ -215,13 +210,13 @@ def _spatial_pool_backward_op(
     g = grad_out.to(x.dtype).contiguous().view(-1)
     scale = _no_scale(x) if channel_scale is None else channel_scale
     grad_x = torch.empty_like(x)
-    grad_scale = torch.empty((0 if channel_scale is None else b, c), dtype=_acc_dtype(x), device=x.device)
+    grad_scale = torch.empty((0 if channel_scale is None else b, c), dtype=_checks.accumulator_dtype(x.dtype), device=x.device)
     wt = _warp.wp_dtype(x.dtype)
     with _warp.stream_scope(x):
         _warp.launch(K.SPATIAL_POOL_BACKWARD_X[wt], x.numel(), [g, scale.view(-1), arg.view(-1), c, hw], [grad_x.view(-1)], x)
         if channel_scale is not None and x.numel():
             lanes = _lanes(b * c, hw)
-            part = torch.empty((b * c, lanes), dtype=_acc_dtype(x), device=x.device)
+            part = torch.empty((b * c, lanes), dtype=_checks.accumulator_dtype(x.dtype), device=x.device)
             _warp.launch(
                 K.SPATIAL_SCALE_GRAD_PARTIALS[wt], (b * c, lanes), [x.view(-1), g, arg.view(-1), c, hw, lanes], [part], x
             )
@@ -232,7 +227,7 @@ def _spatial_pool_backward_op(
 @_spatial_pool_backward_op.register_fake
 def _(grad_out, x, channel_scale, arg):
     shape = (0 if channel_scale is None else x.shape[0], x.shape[1])
-    return torch.empty_like(x), x.new_empty(shape, dtype=_acc_dtype(x))
+    return torch.empty_like(x), x.new_empty(shape, dtype=_checks.accumulator_dtype(x.dtype))
 
 
 def _spatial_pool_setup(ctx, inputs, output):
@@ -271,7 +266,7 @@ def cbam_apply(x: Tensor, channel_scale: Tensor, spatial_scale: Tensor) -> Tenso
     b, c, h, w = x.shape
     _check_scale("channel_scale", channel_scale, (b, c), x)
     _check_scale("spatial_scale", spatial_scale, (b, 1, h, w), x)
-    acc = _acc_dtype(x)
+    acc = _checks.accumulator_dtype(x.dtype)
     cs, ss = channel_scale.to(acc).contiguous(), spatial_scale.to(acc).contiguous()
     return torch.ops.attbev.cbam_apply(x.contiguous(), cs, ss)
 

@@ -271,7 +271,7 @@ def _conv_through(x: Tensor, weight: Tensor, index: Tensor) -> Tensor:
 def _gather_conv(x: Tensor, weight: Tensor, index: Tensor) -> Tensor:
     """out[j] = sum_k x[index[k, j]] @ weight[k] (weight [K, C, Cout]; -1 reads nothing): the Warp kernel."""
     k, c, cout = weight.shape
-    acc = torch.float32 if x.dtype in (torch.float16, torch.bfloat16) else x.dtype
+    acc = _checks.accumulator_dtype(x.dtype)
     w = torch.nn.functional.pad(weight.to(acc), (0, -cout % 4)).contiguous()  # 4 output channels per thread
     out = x.new_empty((index.shape[1], w.shape[2]))
     with _warp.stream_scope(x):
@@ -351,7 +351,7 @@ def _groups(counts: List[int]):
 def _sparse_conv_pairs_op(features: Tensor, weight: Tensor, outputs: Tensor, inputs: Tensor, counts: List[int],
                           num_outputs: int) -> Tensor:
     """out[outputs[p]] += features[inputs[p]] @ weight[:, k].T for the pairs p of each offset k, k in order."""
-    acc = torch.float32 if features.dtype in (torch.float16, torch.bfloat16) else features.dtype
+    acc = _checks.accumulator_dtype(features.dtype)
     out = features.new_zeros((num_outputs, weight.shape[0]), dtype=acc)
     for k, i, j in _groups(counts):
         if j > i:  # one row per output per offset: the additions of one index_add_ never meet

@@ -432,14 +432,11 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
     if feats.shape[:2] != depth.shape[:2] or feats.shape[3:] != depth.shape[3:]:
         raise ValueError(f"feats must be [B, N, C, fH, fW] = {[b, n, 'C', fh, fw]}, got {list(feats.shape)}")
     b, gz, gx, gy = plan.bev_shape
-    if gz > 1:
-        return _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.ranks_bev, plan.pixel_groups,
-                     list(plan.bev_shape), gx * gy)
     # One z cell (BEVFusion): pool cell-major, the threads of a cell writing one coalesced row, and hand the
     # buffer out as the [B, C, X, Y] tensor it is in channels_last memory format (no transposing copy).
     out = _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.ranks_bev, plan.pixel_groups,
-                list(plan.bev_shape), 1)
-    return out.view(b, gx, gy, -1).permute(0, 3, 1, 2)
+                list(plan.bev_shape), gx * gy if gz > 1 else 1)
+    return out if gz > 1 else out.view(b, gx, gy, -1).permute(0, 3, 1, 2)
 
 
 def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: Schedule, ranks_bev: Tensor,

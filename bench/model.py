@@ -28,7 +28,7 @@ from attbev_warp.bench import harness
 from attbev_warp.data import sample
 from attbev_warp.models import StageTimer, build_model
 from attbev_warp.testing import sweeps_cloud
-from attbev_warp.train.trainer import to_device
+from attbev_warp.train.trainer import map_tensors, to_device
 
 DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -37,10 +37,7 @@ def host_batch(image_size, sweeps: int, pin: bool) -> dict:
     """The bundled frame as a B = 1 batch on the host, its cloud replicated into ``sweeps`` sweeps."""
     batch = sample.sample_batch(image_size)
     batch["points"] = [sweeps_cloud(sweeps)]
-    if pin:
-        batch = {k: (v.pin_memory() if isinstance(v, torch.Tensor) else [t.pin_memory() for t in v]
-                     if isinstance(v, list) and v and isinstance(v[0], torch.Tensor) else v) for k, v in batch.items()}
-    return batch
+    return map_tensors(batch, torch.Tensor.pin_memory) if pin else batch
 
 
 def run(model, batch: dict, device: torch.device, amp: str, reference: bool, iters: int, warmup: int = 3) -> dict:

@@ -136,15 +136,20 @@ def epoch_batches(samples: int, cfg: TrainConfig, epoch: int, rank: int = 0, wor
     return [[(i, epoch) for i in order[j : j + cfg.batch_size]] for j in range(0, len(order) - cfg.batch_size + 1, cfg.batch_size)]
 
 
+def map_tensors(batch: dict, fn) -> dict:
+    """A collated batch with ``fn`` applied to its tensors and lists of tensors; other values as they are."""
+    def apply(v):
+        if isinstance(v, torch.Tensor):
+            return fn(v)
+        if isinstance(v, list) and v and isinstance(v[0], torch.Tensor):
+            return [fn(t) for t in v]
+        return v
+    return {k: apply(v) for k, v in batch.items()}
+
+
 def to_device(batch: dict, device) -> dict:
     """A collated batch (tensors and lists of tensors) on device; other values as they are."""
-    def move(v):
-        if isinstance(v, torch.Tensor):
-            return v.to(device, non_blocking=True)
-        if isinstance(v, list) and v and isinstance(v[0], torch.Tensor):
-            return [t.to(device, non_blocking=True) for t in v]
-        return v
-    return {k: move(v) for k, v in batch.items()}
+    return map_tensors(batch, lambda t: t.to(device, non_blocking=True))
 
 
 class Trainer:

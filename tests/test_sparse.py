@@ -194,3 +194,6 @@ def test_fused_and_gather_gemm_agree(device, dtype):
     assert torch.equal(auto.float(), outs["fused" if device.type == "cuda" else "pairs"][0])
     with pytest.raises(ValueError, match="algorithm must be one of"):
         sparse_ops.sparse_conv(x.features, weight, kmap, "winograd")
+    other = sparse_ops.kernel_pairs(kmap[:26])  # the pairs of another map
+    with pytest.raises(ValueError, match="pairs must be kernel_pairs"):
+        sparse_ops.sparse_conv(x.features, weight, kmap, "pairs", other)

@@ -235,6 +235,10 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
     features, weight = features.contiguous(), weight.to(features.dtype)
     if algorithm == "pairs":
         pairs = kernel_pairs(kmap) if pairs is None else pairs
+        if len(pairs.counts) != kmap.shape[0] or pairs.outputs.shape != pairs.inputs.shape \
+                or pairs.outputs.shape[0] != sum(pairs.counts):
+            raise ValueError(f"pairs must be kernel_pairs(kmap) ({kmap.shape[0]} offsets), got {len(pairs.counts)} offsets "
+                             f"and {pairs.outputs.shape[0]} pairs for {sum(pairs.counts)} counted")
         return torch.ops.attbev.sparse_conv_pairs(features, weight, pairs.outputs, pairs.inputs, pairs.counts, kmap.shape[1])
     return torch.ops.attbev.sparse_conv(features, weight, kmap.contiguous(), algorithm)
 

@@ -9,7 +9,8 @@
 # strided convolution; and the convolution itself through a kernel map
 # (gather_conv: each thread sums its output site's K inputs for 4 output
 # channels in a fixed order, so no columns are materialised and no atomics
-# are used: bit-identical results).
+# are used: bit-identical results), and the ordered sum of the per-pair GEMM
+# rows of the pairs algorithm (sum_pair_rows).
 ###########################################################################
 
 from typing import Any
@@ -149,8 +150,32 @@ def gather_conv(
     out[j, c + 3] = out.dtype(a3)
 
 
+@wp.kernel
+def sum_pair_rows(
+    products: wp.array2d[Any],
+    order: wp.array[wp.int32],
+    starts: wp.array[wp.int32],
+    # outputs
+    out: wp.array2d[Any],
+):
+    """out[r, c] = sum of products[order[t], c] for t in [starts[r], starts[r + 1]), t ascending.
+
+    The pairs of row r listed in a fixed order (CSR by output, offsets ascending), so the sum has no
+    racing additions: bit-identical run to run. products [P, C] of dtype T, out of the accumulator
+    dtype A; threads of one row read one coalesced product row.
+    """
+    r, c = wp.tid()
+    acc = out.dtype(0.0)
+    for t in range(starts[r], starts[r + 1]):
+        acc += out.dtype(products[order[t], c])
+    out[r, c] = acc
+
+
 # Typed instances, created before any launch (one module build): data dtype T, accumulator dtype A.
+_TYPES = ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32), (wp.float64, wp.float64))
 GATHER_CONV = {
-    t: wp.overload(gather_conv, {"x": wp.array2d[t], "weight": wp.array3d[a], "out": wp.array2d[t]})
-    for t, a in ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32), (wp.float64, wp.float64))
+    t: wp.overload(gather_conv, {"x": wp.array2d[t], "weight": wp.array3d[a], "out": wp.array2d[t]}) for t, a in _TYPES
+}
+SUM_PAIR_ROWS = {
+    t: wp.overload(sum_pair_rows, {"products": wp.array2d[t], "out": wp.array2d[a]}) for t, a in _TYPES
 }

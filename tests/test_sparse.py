@@ -62,7 +62,7 @@ def test_indice_key_reuses_maps_and_pairs(monkeypatch):
     x = random_sparse("cpu")
     a, b = SubMConv3d(3, 3, 3, indice_key="subm1").double(), SubMConv3d(3, 3, 3, indice_key="subm1").double()
     built = []
-    monkeypatch.setattr(sparse_ops, "kernel_pairs", lambda kmap, f=sparse_ops.kernel_pairs: built.append(1) or f(kmap))
+    monkeypatch.setattr(sparse_ops, "kernel_pairs", lambda kmap, n=None, f=sparse_ops.kernel_pairs: built.append(1) or f(kmap, n))
     y = a(x)
     assert len(x.indice_dict) == 1
     z = b(y)
@@ -142,8 +142,8 @@ def test_sparse_conv_op_gradcheck_determinism_and_opcheck(device, algorithm, blo
     runs = [torch.autograd.grad(conv(feats, weight).square().sum(), (feats, weight)) for _ in range(2)]
     assert all(torch.equal(a, b) for a, b in zip(*runs))
     if algorithm == "pairs":
-        pairs = sparse_ops.kernel_pairs(kmap)
-        torch.library.opcheck(torch.ops.attbev.sparse_conv_pairs, (feats, weight, *pairs, kmap.shape[1]))
+        pairs = sparse_ops.kernel_pairs(kmap, x.indices.shape[0])
+        torch.library.opcheck(torch.ops.attbev.sparse_conv_pairs, (feats, weight, *pairs))
     else:
         torch.library.opcheck(torch.ops.attbev.sparse_conv, (feats, weight, kmap, algorithm))
     with pytest.raises(ValueError, match="weight must be"):
@@ -197,3 +197,32 @@ def test_fused_and_gather_gemm_agree(device, dtype):
     other = sparse_ops.kernel_pairs(kmap[:26])  # the pairs of another map
     with pytest.raises(ValueError, match="pairs must be kernel_pairs"):
         sparse_ops.sparse_conv(x.features, weight, kmap, "pairs", other)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.float64])
+def test_pair_sums_kernel_matches_index_add(device, dtype):
+    """The Warp CSR sum (CUDA's path) and CPU's index_add_ add each output's pair rows in the same order."""
+    x = random_sparse(device, shape=(8, 7, 5), c=4, density=0.4, seed=11, dtype=dtype)
+    kmap = sparse_ops.kernel_map(x.indices, x.spatial_shape, x.indices, 3, 1, 1)
+    pairs = sparse_ops.kernel_pairs(kmap, x.indices.shape[0])
+    assert pairs.output_starts[-1] == pairs.outputs.shape[0] and pairs.input_starts[-1] == pairs.inputs.shape[0]
+    assert torch.equal(pairs.outputs[pairs.by_output.long()], pairs.outputs.sort().values)
+    products = torch.randn((pairs.outputs.shape[0], 5), device=device).to(dtype)
+    acc = torch.float64 if dtype == torch.float64 else torch.float32
+    want = products.new_zeros((kmap.shape[1], 5), dtype=acc).index_add_(0, pairs.outputs, products.to(acc))
+    assert torch.equal(sparse_ops._sum_pair_rows(products, pairs.by_output, pairs.output_starts), want)
+
+
+def test_pairs_backward_without_input_order(device):
+    """Pairs built without num_inputs (under no_grad, say) still give the same gradients: the backward orders them."""
+    x = random_sparse(device, shape=(6, 5, 4), c=3, density=0.4, seed=12)
+    kmap = sparse_ops.kernel_map(x.indices, x.spatial_shape, x.indices, 3, 1, 1)
+    weight = torch.randn((2, 27, 3), dtype=torch.float64, device=device, requires_grad=True)
+    grads = []
+    for pairs in (sparse_ops.kernel_pairs(kmap), sparse_ops.kernel_pairs(kmap, x.indices.shape[0])):
+        feats = x.features.clone().requires_grad_(True)
+        sparse_ops.sparse_conv(feats, weight, kmap, "pairs", pairs).square().sum().backward()
+        grads.append((feats.grad, weight.grad.clone()))
+        weight.grad = None
+    assert pairs.by_input is not None and all(torch.equal(a, b) for a, b in zip(*grads))
+

@@ -8,7 +8,7 @@ kernel map ``[K, M_out]`` holds, for every output site j and offset k, the input
 
 from __future__ import annotations
 
-from typing import List, NamedTuple, Sequence
+from typing import List, NamedTuple, Optional, Sequence
 
 import torch
 import warp as wp
@@ -161,20 +161,44 @@ def kernel_map_reference(in_coords: Tensor, in_shape: Sequence[int], out_coords:
 
 
 class KernelPairs(NamedTuple):
-    """The active (output, input) pairs of a kernel map, grouped by offset (k ascending, then output):
-    ``outputs``, ``inputs`` int64 [P]; ``counts[k]`` = number of pairs of offset k. See :func:`kernel_pairs`."""
+    """The active (output, input) pairs of a kernel map, for ``sparse_conv(algorithm="pairs")``:
+
+    * ``outputs``, ``inputs``: int64 [P], grouped by offset (k ascending, then output ascending);
+      ``counts[k]``: the number of pairs of offset k (a list: the GEMM sizes);
+    * ``by_output``: int32 [P], the pair ids sorted by output (offsets ascending within one output)
+      and ``output_starts``: int32 [M_out + 1], where each output's run begins (CSR);
+    * ``by_input``, ``input_starts``: the same by input ([M_in + 1]) for the feature gradient, or
+      None (built by the backward when it runs). See :func:`kernel_pairs`.
+    """
 
     outputs: Tensor
     inputs: Tensor
     counts: List[int]
+    by_output: Tensor
+    output_starts: Tensor
+    by_input: Tensor | None
+    input_starts: Tensor | None
 
 
-def kernel_pairs(kmap: Tensor) -> KernelPairs:
-    """The pairs of ``kmap`` (int32 [K, M_out]) for ``sparse_conv(algorithm="pairs")``. Two host syncs: build them
-    once per kernel map (the sparse layers do, per ``indice_key``) and pass them to every convolution on it."""
+def _runs(keys: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """(ids of keys sorted stably, int32 [P]; int32 [n + 1] start of each key's run): keys in [0, n)."""
+    order = torch.sort(keys, stable=True).indices.int()
+    starts = torch.zeros(n + 1, dtype=torch.int32, device=keys.device)
+    starts[1:] = torch.bincount(keys, minlength=n).cumsum(0)
+    return order, starts
+
+
+def kernel_pairs(kmap: Tensor, num_inputs: int | None = None) -> KernelPairs:
+    """The pairs of ``kmap`` (int32 [K, M_out]); with ``num_inputs`` (M_in) also their order by input,
+    which the backward needs. One host sync (the pair counts): build them once per kernel map (the
+    sparse layers do, per ``indice_key``) and pass them to every convolution on it."""
     _checks.tensor("kmap", kmap, ndim=2, dtypes=(torch.int32,))
-    k, j = (kmap >= 0).nonzero(as_tuple=True)  # row-major: grouped by k, outputs ascending
-    return KernelPairs(j, kmap[k, j].long(), torch.bincount(k, minlength=kmap.shape[0]).tolist())
+    active = kmap >= 0
+    counts = active.sum(1).tolist()
+    k, j = torch.nonzero_static(active, size=sum(counts)).unbind(1)  # row-major: grouped by k, outputs ascending
+    inputs = kmap[k, j].long()
+    by_input = _runs(inputs, num_inputs) if num_inputs is not None else (None, None)
+    return KernelPairs(j, inputs, counts, *_runs(j, kmap.shape[1]), *by_input)
 
 
 ALGORITHMS = ("auto", "fused", "pairs", "gather_gemm")
@@ -205,11 +229,12 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
 
             * ``"fused"``: the Warp kernel ``gather_conv``, one thread per (output site, 4 output
               channels) summing its K inputs straight from ``features`` (nothing materialised);
-            * ``"pairs"``: per offset k, the active (input, output) pairs only: one gather, one torch
-              GEMM with weight[:, k] (tensor cores) and an ``index_add_`` into the outputs; an output
-              gets at most one row per offset and offsets are added in order (half inputs: each
-              offset's GEMM result is rounded to their dtype, then accumulated in float32). The
-              backward runs the same pairs the other way (no transposed map);
+            * ``"pairs"``: the active (input, output) pairs only: one gather of every pair's input
+              row, one torch GEMM per offset k with weight[:, k] (tensor cores) and one ordered sum
+              per output (a Warp kernel over the pairs sorted by output on CUDA, ``index_add_`` in
+              pair order on CPU), offsets added in order (half inputs: each product row is rounded
+              to their dtype, then accumulated in float32). Memory: P * (Cin + Cout) values for P
+              pairs. The backward runs the same pairs the other way (no transposed map);
             * ``"gather_gemm"``: the K inputs of each output row gathered into [rows, K * Cin] blocks
               (at most BLOCK_BYTES each, zeros for inactive taps), one torch GEMM per block;
             * ``"auto"`` (default): on CUDA ``fused`` while Cin * Cout <= FUSED_MAX_MACS, else ``pairs``;
@@ -234,12 +259,13 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
         features = features.to(torch.get_autocast_dtype(device))
     features, weight = features.contiguous(), weight.to(features.dtype)
     if algorithm == "pairs":
-        pairs = kernel_pairs(kmap) if pairs is None else pairs
+        pairs = kernel_pairs(kmap, features.shape[0]) if pairs is None else pairs
         if len(pairs.counts) != kmap.shape[0] or pairs.outputs.shape != pairs.inputs.shape \
-                or pairs.outputs.shape[0] != sum(pairs.counts):
-            raise ValueError(f"pairs must be kernel_pairs(kmap) ({kmap.shape[0]} offsets), got {len(pairs.counts)} offsets "
-                             f"and {pairs.outputs.shape[0]} pairs for {sum(pairs.counts)} counted")
-        return torch.ops.attbev.sparse_conv_pairs(features, weight, pairs.outputs, pairs.inputs, pairs.counts, kmap.shape[1])
+                or pairs.outputs.shape[0] != sum(pairs.counts) or pairs.output_starts.shape[0] != kmap.shape[1] + 1:
+            raise ValueError(f"pairs must be kernel_pairs(kmap) ({kmap.shape[0]} offsets, {kmap.shape[1]} outputs), got "
+                             f"{len(pairs.counts)} offsets, {pairs.output_starts.shape[0] - 1} outputs and "
+                             f"{pairs.outputs.shape[0]} pairs for {sum(pairs.counts)} counted")
+        return torch.ops.attbev.sparse_conv_pairs(features, weight, *pairs)
     return torch.ops.attbev.sparse_conv(features, weight, kmap.contiguous(), algorithm)
 
 
@@ -351,36 +377,69 @@ def _groups(counts: List[int]):
         start += n
 
 
+def _sum_pair_rows(products: Tensor, order: Tensor, starts: Tensor) -> Tensor:
+    """[M, C] accumulator-dtype sums of each CSR run of products (the Warp kernel ``sum_pair_rows``)."""
+    out = products.new_empty((starts.shape[0] - 1, products.shape[1]), dtype=_checks.accumulator_dtype(products.dtype))
+    with _warp.stream_scope(products):
+        _warp.launch(K.SUM_PAIR_ROWS[_warp.wp_dtype(products.dtype)], out.shape, [products, order, starts], [out], products)
+    return out
+
+
+def _pairs_conv(x: Tensor, weight: Tensor, targets: Tensor, sources: Tensor, counts: List[int], order: Tensor,
+                starts: Tensor) -> Tensor:
+    """[M, Cout] = sum over the pairs p of each offset k, k ascending, of x[sources[p]] @ weight[k] into row
+    targets[p] (weight [K, Cin, Cout]; order, starts: the pairs' CSR by target), summed in the accumulator
+    dtype (half types: each product row is rounded to their dtype first).
+
+    CUDA: one gather of every pair's row, one GEMM per offset into its slice of the products, one ordered
+    sum per target (Warp). CPU: per offset a gather, a GEMM and an ``index_add_`` (serial, in pair order:
+    the same order), cache-sized and on torch's threads (Warp runs CPU kernels on one thread)."""
+    m, acc = starts.shape[0] - 1, _checks.accumulator_dtype(x.dtype)
+    if x.device.type == "cpu":
+        out = x.new_zeros((m, weight.shape[2]), dtype=acc)
+        for k, i, j in _groups(counts):
+            if j > i:
+                out.index_add_(0, targets[i:j], (x[sources[i:j]] @ weight[k]).to(acc))
+        return out.to(x.dtype)
+    rows = x.index_select(0, sources)
+    products = rows.new_empty((rows.shape[0], weight.shape[2]))
+    for k, i, j in _groups(counts):
+        if j > i:
+            torch.mm(rows[i:j], weight[k], out=products[i:j])
+    del rows
+    return _sum_pair_rows(products, order, starts).to(x.dtype)
+
+
 @torch.library.custom_op("attbev::sparse_conv_pairs", mutates_args=())
 def _sparse_conv_pairs_op(features: Tensor, weight: Tensor, outputs: Tensor, inputs: Tensor, counts: List[int],
-                          num_outputs: int) -> Tensor:
-    """out[outputs[p]] += features[inputs[p]] @ weight[:, k].T for the pairs p of each offset k, k in order."""
-    acc = _checks.accumulator_dtype(features.dtype)
-    out = features.new_zeros((num_outputs, weight.shape[0]), dtype=acc)
-    for k, i, j in _groups(counts):
-        if j > i:  # one row per output per offset: the additions of one index_add_ never meet
-            out.index_add_(0, outputs[i:j], (features[inputs[i:j]] @ weight[:, k].T).to(acc))
-    return out.to(features.dtype)
+                          by_output: Tensor, output_starts: Tensor, by_input: Optional[Tensor],
+                          input_starts: Optional[Tensor]) -> Tensor:
+    """out[o] = sum over the pairs (o, i) of offset k, k ascending, of features[i] @ weight[:, k].T."""
+    with torch.autocast(features.device.type, enabled=False):  # dtypes are settled by sparse_conv; mm(out=) as is
+        return _pairs_conv(features, weight.permute(1, 2, 0), outputs, inputs, counts, by_output, output_starts)
 
 
 @_sparse_conv_pairs_op.register_fake
-def _(features, weight, outputs, inputs, counts, num_outputs):
-    return features.new_empty((num_outputs, weight.shape[0]))
+def _(features, weight, outputs, inputs, counts, by_output, output_starts, by_input, input_starts):
+    return features.new_empty((output_starts.shape[0] - 1, weight.shape[0]))
 
 
 def _pairs_setup(ctx, inputs, output):
-    features, weight, outputs, pair_inputs, ctx.counts, _ = inputs
-    ctx.save_for_backward(features, weight, outputs, pair_inputs)
+    features, weight, outputs, pair_inputs, ctx.counts, _, _, by_input, input_starts = inputs
+    if by_input is None:
+        by_input, input_starts = _runs(pair_inputs, features.shape[0])
+    ctx.save_for_backward(features, weight, outputs, pair_inputs, by_input, input_starts)
 
 
 def _pairs_backward(ctx, grad_out):
-    features, weight, outputs, inputs = ctx.saved_tensors
+    features, weight, outputs, inputs, by_input, input_starts = ctx.saved_tensors
     grad_out = grad_out.to(features.dtype).contiguous()
-    # The same pairs the other way: d features[inputs[p]] += grad_out[outputs[p]] @ weight[:, k].
-    grad_features = torch.ops.attbev.sparse_conv_pairs(grad_out, weight.transpose(0, 2), inputs, outputs, ctx.counts,
-                                                       features.shape[0])
-    grad_weight = torch.stack([grad_out[outputs[i:j]].T @ features[inputs[i:j]] for _, i, j in _groups(ctx.counts)], 1)
-    return grad_features, grad_weight.to(weight.dtype), None, None, None, None
+    with torch.autocast(features.device.type, enabled=False):
+        # The same pairs the other way: d features[i] = sum over the pairs (o, i) of grad_out[o] @ weight[:, k].
+        grad_features = _pairs_conv(grad_out, weight.permute(1, 0, 2), inputs, outputs, ctx.counts, by_input,
+                                    input_starts)
+        grad_weight = torch.stack([grad_out[outputs[i:j]].T @ features[inputs[i:j]] for _, i, j in _groups(ctx.counts)], 1)
+    return grad_features, grad_weight.to(weight.dtype), None, None, None, None, None, None, None
 
 
 _sparse_conv_pairs_op.register_autograd(_pairs_backward, setup_context=_pairs_setup)

@@ -226,3 +226,18 @@ def test_pairs_backward_without_input_order(device):
         weight.grad = None
     assert pairs.by_input is not None and all(torch.equal(a, b) for a, b in zip(*grads))
 
+
+def test_unkeyed_submanifold_layers_share_one_map(monkeypatch):
+    """Layers without indice_key on the same sites build one map (a SparseBasicBlock's two convs); other sites
+    get their own."""
+    x = random_sparse("cpu")
+    built = []
+    monkeypatch.setattr(sparse_ops, "kernel_map", lambda *a, f=sparse_ops.kernel_map: built.append(1) or f(*a))
+    a, b = SubMConv3d(3, 3, 3).double(), SubMConv3d(3, 3, 3).double()
+    z = b(a(x))
+    assert len(built) == 1
+    torch.testing.assert_close(z.features, b(a(random_sparse("cpu"))).features)  # a fresh cache: the same result
+    assert len(built) == 2
+    SubMConv3d(3, 3, 3).double()(SparseTensor(x.features, x.indices.clone(), x.spatial_shape, x.batch_size,
+                                              x.indice_dict))
+    assert len(built) == 3  # equal values in another tensor: not assumed to be the same sites

@@ -65,9 +65,11 @@ class _SparseConv(nn.Module):
     subm = False
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size, stride=1, padding=0, bias: bool = False,
-                 indice_key: str | None = None):
+                 indice_key: str | None = None, algorithm: str = "auto"):
         super().__init__()
         self.in_channels, self.out_channels = in_channels, out_channels
+        sparse_ops.resolve_algorithm(algorithm, "cpu", in_channels, out_channels)  # validates the name
+        self.algorithm = algorithm
         self.kernel_size = sparse_ops._triple("kernel_size", kernel_size, 1)
         self.stride = [1, 1, 1] if self.subm else sparse_ops._triple("stride", stride, 1)
         # A submanifold kernel is centred on its site whatever padding says, as in spconv.
@@ -79,11 +81,17 @@ class _SparseConv(nn.Module):
         fan_in = in_channels * self.kernel_size[0] * self.kernel_size[1] * self.kernel_size[2]
         nn.init.uniform_(self.weight, -fan_in**-0.5, fan_in**-0.5)
 
-    def _sites(self, x: SparseTensor) -> list:
+    def _sites(self, x: SparseTensor, algorithm: str) -> list:
         """[out_coords, out_shape, kmap, pairs or None], shared by the layers of one ``indice_key`` (the pairs are
-        built once, by the first of them that convolves with the ``pairs`` algorithm)."""
-        key = (self.indice_key, self.subm, tuple(self.kernel_size), tuple(self.stride), tuple(self.padding))
-        entry = x.indice_dict.get(key) if self.indice_key is not None else None
+        built once, by the first of them that convolves with the ``pairs`` algorithm). A submanifold map depends
+        only on the sites, so without a key it is shared by the layers on the same ``indices`` tensor."""
+        if self.indice_key is not None:
+            key = (self.indice_key, self.subm, tuple(self.kernel_size), tuple(self.stride), tuple(self.padding))
+        else:
+            key = (None, id(x.indices), tuple(self.kernel_size)) if self.subm else None
+        entry = x.indice_dict.get(key) if key is not None else None
+        if entry is not None and key[0] is None and entry[0] is not x.indices:  # held by the entry: ids not reused
+            entry = None
         if entry is None:
             if self.subm:
                 out_coords, out_shape = x.indices, x.spatial_shape
@@ -92,26 +100,27 @@ class _SparseConv(nn.Module):
                                                                 self.padding)
             kmap = sparse_ops.kernel_map(x.indices, x.spatial_shape, out_coords, self.kernel_size, self.stride, self.padding)
             entry = [out_coords, out_shape, kmap, None]
-            if self.indice_key is not None:
+            if key is not None:
                 x.indice_dict[key] = entry
-        algorithm = sparse_ops.resolve_algorithm("auto", x.features.device.type, self.in_channels, self.out_channels)
-        if algorithm == "pairs" and entry[3] is None:
-            entry[3] = sparse_ops.kernel_pairs(entry[2])
+        if algorithm == "pairs" and entry[3] is None:  # by input too when a backward may come
+            entry[3] = sparse_ops.kernel_pairs(entry[2], x.indices.shape[0] if torch.is_grad_enabled() else None)
         return entry
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         if x.features.shape[1] != self.in_channels:
             raise ValueError(f"{type(self).__name__}: features must have {self.in_channels} channels, got {x.features.shape[1]}")
-        out_coords, out_shape, kmap, pairs = self._sites(x)
+        algorithm = sparse_ops.resolve_algorithm(self.algorithm, x.features.device.type, self.in_channels,
+                                                 self.out_channels)
+        out_coords, out_shape, kmap, pairs = self._sites(x, algorithm)
         out = sparse_ops.sparse_conv(x.features, self.weight.reshape(self.out_channels, -1, self.in_channels), kmap,
-                                     pairs=pairs)
+                                     algorithm, pairs)
         if self.bias is not None:
             out = out + self.bias.to(out.dtype)
         return SparseTensor(out, out_coords, out_shape, x.batch_size, x.indice_dict, check=False)
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, stride={self.stride}, "
-                f"padding={self.padding}, indice_key={self.indice_key!r}")
+                f"padding={self.padding}, indice_key={self.indice_key!r}, algorithm={self.algorithm!r}")
 
 
 class SubMConv3d(_SparseConv):
@@ -123,8 +132,8 @@ class SubMConv3d(_SparseConv):
     subm = True
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size, padding=0, bias: bool = False,
-                 indice_key: str | None = None):
-        super().__init__(in_channels, out_channels, kernel_size, 1, padding, bias, indice_key)
+                 indice_key: str | None = None, algorithm: str = "auto"):
+        super().__init__(in_channels, out_channels, kernel_size, 1, padding, bias, indice_key, algorithm)
 
 
 class SparseConv3d(_SparseConv):
@@ -160,11 +169,11 @@ def _conv_bn_relu(conv: _SparseConv) -> SparseSequential:
 class SparseBasicBlock(nn.Module):
     """conv1 (SubM 3x3x3) -> bn1 -> ReLU -> conv2 -> bn2 -> + identity -> ReLU (mmdet3d's SparseBasicBlock)."""
 
-    def __init__(self, channels: int, indice_key: str | None = None):
+    def __init__(self, channels: int, indice_key: str | None = None, algorithm: str = "auto"):
         super().__init__()
-        self.conv1 = SubMConv3d(channels, channels, 3, padding=1, indice_key=indice_key)
+        self.conv1 = SubMConv3d(channels, channels, 3, padding=1, indice_key=indice_key, algorithm=algorithm)
         self.bn1 = SparseBatchNorm1d(channels)
-        self.conv2 = SubMConv3d(channels, channels, 3, padding=1, indice_key=indice_key)
+        self.conv2 = SubMConv3d(channels, channels, 3, padding=1, indice_key=indice_key, algorithm=algorithm)
         self.bn2 = SparseBatchNorm1d(channels)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
@@ -177,7 +186,8 @@ class BEVFusionSparseEncoder(nn.Module):
     """BEVFusion's LiDAR backbone (spec §5), state_dict keys as ``pts_middle_encoder.*``.
 
     ``forward(voxel_features [M, C], coords int32 [M, 4] (b, x, y, z), batch_size) -> [B, out*2, X/8, Y/8]``
-    (nuScenes: [B, 256, 180, 180], rows x, columns y, channel c * 2 + z).
+    (nuScenes: [B, 256, 180, 180], rows x, columns y, channel c * 2 + z). ``algorithm`` is every convolution's
+    ``sparse_conv`` algorithm (default "auto").
     """
 
     def __init__(
@@ -188,23 +198,27 @@ class BEVFusionSparseEncoder(nn.Module):
         output_channels: int = 128,
         encoder_channels=((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128)),
         encoder_paddings=((0, 0, 1), (0, 0, 1), (0, 0, (1, 1, 0)), (0, 0)),
+        algorithm: str = "auto",
     ):
         super().__init__()
         self.sparse_shape = [int(s) for s in sparse_shape]
-        self.conv_input = _conv_bn_relu(SubMConv3d(in_channels, base_channels, 3, padding=1, indice_key="subm1"))
+        self.conv_input = _conv_bn_relu(SubMConv3d(in_channels, base_channels, 3, padding=1, indice_key="subm1",
+                                                    algorithm=algorithm))
         self.encoder_layers = SparseSequential()
         cin = base_channels
         for i, (channels, paddings) in enumerate(zip(encoder_channels, encoder_paddings)):
             stage = SparseSequential()
             for j, (cout, pad) in enumerate(zip(channels, paddings)):
                 if i != len(encoder_channels) - 1 and j == len(channels) - 1:
-                    stage.add_module(str(j), _conv_bn_relu(SparseConv3d(cin, cout, 3, stride=2, padding=pad, indice_key=f"spconv{i + 1}")))
+                    stage.add_module(str(j), _conv_bn_relu(SparseConv3d(cin, cout, 3, stride=2, padding=pad,
+                                                                       indice_key=f"spconv{i + 1}", algorithm=algorithm)))
                 else:
-                    stage.add_module(str(j), SparseBasicBlock(cout))
+                    stage.add_module(str(j), SparseBasicBlock(cout, algorithm=algorithm))
                 cin = cout
             self.encoder_layers.add_module(f"encoder_layer{i + 1}", stage)
         self.conv_out = _conv_bn_relu(
-            SparseConv3d(cin, output_channels, (1, 1, 3), stride=(1, 1, 2), padding=0, indice_key="spconv_down2")
+            SparseConv3d(cin, output_channels, (1, 1, 3), stride=(1, 1, 2), padding=0, indice_key="spconv_down2",
+                         algorithm=algorithm)
         )
 
     def forward(self, voxel_features: Tensor, coords: Tensor, batch_size: int) -> Tensor:

@@ -242,35 +242,47 @@ def sum_chunk_partials(
     out[split_offset(run_dest[r], inner, channels) + c * inner] = acc
 
 
+@wp.func
+def row_dot(a: wp.array[Any], ao: int, b: wp.array[Any], bo: int, c4: int) -> Any:
+    """sum of a[ao : ao + c4] * b[bo : bo + c4] (4-vector rows), four vectors of each row in flight per step."""
+    acc = a.dtype(0.0)
+    c = int(0)
+    while c + 3 < c4:
+        a0, a1, a2, a3 = a[ao + c], a[ao + c + 1], a[ao + c + 2], a[ao + c + 3]
+        b0, b1, b2, b3 = b[bo + c], b[bo + c + 1], b[bo + c + 2], b[bo + c + 3]
+        acc = acc + wp.cw_mul(a0, b0) + wp.cw_mul(a1, b1) + wp.cw_mul(a2, b2) + wp.cw_mul(a3, b3)
+        c += 4
+    while c < c4:
+        acc += wp.cw_mul(a[ao + c], b[bo + c])
+        c += 1
+    return acc[0] + acc[1] + acc[2] + acc[3]
+
+
 @wp.kernel
 def bev_pool_backward_depth(
     grad_out: wp.array[Any],
     feats: wp.array[Any],
-    ranks_depth: wp.array[wp.int32],
-    ranks_feat: wp.array[wp.int32],
-    ranks_bev: wp.array[wp.int32],
+    pixel_ranks_depth: wp.array[wp.int32],
+    pixel_ranks_bev: wp.array[wp.int32],
+    pixel_starts: wp.array[wp.int32],
+    pixel_lengths: wp.array[wp.int32],
     channels: int,
+    width: int,
     # outputs
     grad_depth: wp.array[Any],
 ):
     """d depth of each kept point = sum_c grad_out[cell, c] * feats[pixel, c] (each depth entry has one point).
 
-    grad_out (cell-major) and feats (channels-last) are 4-vector rows [* , C4] with zero padding, so a thread
-    reads its two rows 4 channels per load, two rows' loads in flight at a time."""
-    k = wp.tid()
+    One thread per (pixel q, s < width): q's points s, s + width, ... (width = the depth bins: one
+    each). The threads of a warp are one pixel's depth bins, so they share one feats row (a
+    broadcast) and read their cells' grad_out rows. grad_out (cell-major) and feats (channels-last)
+    are 4-vector rows [*, C4] with zero padding.
+    """
+    q, s = wp.tid()
     c4 = (channels + 3) / 4
-    fo = ranks_feat[k] * c4
-    go = ranks_bev[k] * c4
-    acc = grad_out.dtype(0.0)
-    c = int(0)
-    while c + 1 < c4:
-        g0, g1 = grad_out[go + c], grad_out[go + c + 1]
-        f0, f1 = feats[fo + c], feats[fo + c + 1]
-        acc = acc + wp.cw_mul(g0, f0) + wp.cw_mul(g1, f1)
-        c += 2
-    if c < c4:
-        acc += wp.cw_mul(grad_out[go + c], feats[fo + c])
-    grad_depth[ranks_depth[k]] = acc[0] + acc[1] + acc[2] + acc[3]
+    end = pixel_starts[q] + pixel_lengths[q]
+    for t in range(pixel_starts[q] + s, end, width):
+        grad_depth[pixel_ranks_depth[t]] = row_dot(grad_out, pixel_ranks_bev[t] * c4, feats, q * c4, c4)
 
 
 @wp.kernel

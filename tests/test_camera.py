@@ -267,13 +267,13 @@ def test_opcheck(device):
     feats_cl = camera._channels_last(feats.detach()).requires_grad_(True)
     torch.library.opcheck(
         torch.ops.attbev.bev_pool,
-        (depth, feats_cl, *plan[:2], list(plan.pool[:6]), plan.pool.slots, plan.ranks_bev, list(plan.pixel_groups),
+        (depth, feats_cl, *plan[:2], list(plan.pool[:6]), plan.pool.slots, list(plan.pixel_groups),
          list(plan.bev_shape), 40 * 40),
     )
     out = camera.bev_pool(depth, feats, plan)
     torch.library.opcheck(
         torch.ops.attbev.bev_pool_backward,
-        (torch.randn_like(out), depth.detach(), feats_cl.detach(), *plan[:3], list(plan.pixel_groups), 40 * 40),
+        (torch.randn_like(out), depth.detach(), feats_cl.detach(), list(plan.pixel_groups), 40 * 40),
     )
     xyz = torch.randn(200, 3, device=device) * 10
     sample = torch.zeros(200, dtype=torch.int32, device=device)

@@ -48,6 +48,5 @@ def bev_pool_v2(
     pool = camera.schedule(interval_starts, interval_lengths, ranks_bev[interval_starts.long()], camera.DEFAULT_CHUNK)
     pixels = depth.shape[0] * depth.shape[1] * depth.shape[3] * depth.shape[4]
     groups = camera.pixel_groups(ranks_depth, ranks_feat, ranks_bev, pixels)
-    out = camera._pool(depth, feat.permute(0, 1, 4, 2, 3), ranks_depth, ranks_feat, pool, ranks_bev, groups,
-                       [b, z, y, x], 1)
+    out = camera._pool(depth, feat.permute(0, 1, 4, 2, 3), ranks_depth, ranks_feat, pool, groups, [b, z, y, x], 1)
     return out.view(b, z, y, x, c).permute(0, 4, 1, 2, 3).contiguous().to(depth.dtype)

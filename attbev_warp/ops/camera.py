@@ -234,7 +234,7 @@ class BEVPoolPlan(NamedTuple):
     * ranks_bev int32 [K]: flat cell ``((b * Z + z) * X + x) * Y + y``.
     * interval_starts / interval_lengths / interval_cells int32 [I]: one run per non-empty cell.
     * pixel_ranks_depth / pixel_ranks_bev int32 [K]: the same points grouped by pixel (in depth
-      order within a pixel), for the feature gradient; pixel_starts / pixel_lengths int32
+      order within a pixel), what the backward walks; pixel_starts / pixel_lengths int32
       [B*N*fH*fW]: each pixel's run there (length 0: no point of the pixel reaches the grid).
     * pool: :class:`Schedule` of the cell intervals (the forward's threads).
     * depth_shape (B, N, D, fH, fW) and bev_shape (B, Z, X, Y): plain int tuples (known without a sync).
@@ -263,7 +263,7 @@ class BEVPoolPlan(NamedTuple):
 
     @property
     def pixel_groups(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """(pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths): what the feature gradient walks."""
+        """(pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths): what the backward walks."""
         return self.pixel_ranks_depth, self.pixel_ranks_bev, self.pixel_starts, self.pixel_lengths
 
 
@@ -434,19 +434,19 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
     b, gz, gx, gy = plan.bev_shape
     # One z cell (BEVFusion): pool cell-major, the threads of a cell writing one coalesced row, and hand the
     # buffer out as the [B, C, X, Y] tensor it is in channels_last memory format (no transposing copy).
-    out = _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.ranks_bev, plan.pixel_groups,
-                list(plan.bev_shape), gx * gy if gz > 1 else 1)
+    out = _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.pixel_groups, list(plan.bev_shape),
+                gx * gy if gz > 1 else 1)
     return out if gz > 1 else out.view(b, gx, gy, -1).permute(0, 3, 1, 2)
 
 
-def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: Schedule, ranks_bev: Tensor,
+def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: Schedule,
           pixel_groups: Sequence[Tensor], bev_shape: List[int], out_inner: int) -> Tensor:
     """The bev_pool op in depth/feats' promoted dtype (half types pooled in float32); checks done by the callers."""
     dtype = torch.promote_types(depth.dtype, feats.dtype)
     compute = dtype if dtype in _NATIVE else torch.float32
     out = torch.ops.attbev.bev_pool(
         depth.to(compute).contiguous(), _channels_last(feats.to(compute)), ranks_depth, ranks_feat, list(pool[:6]),
-        pool.slots, ranks_bev, list(pixel_groups), bev_shape, out_inner,
+        pool.slots, list(pixel_groups), bev_shape, out_inner,
     )
     return out.to(dtype)
 
@@ -474,10 +474,10 @@ def _vec4_rows(t: Tensor, channels: int) -> Tensor:
 @torch.library.custom_op("attbev::bev_pool", mutates_args=())
 def _bev_pool_op(
     depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: List[Tensor], pool_slots: int,
-    ranks_bev: Tensor, pixel_groups: List[Tensor], bev_shape: List[int], out_inner: int,
+    pixel_groups: List[Tensor], bev_shape: List[int], out_inner: int,
 ) -> Tensor:
     """feats: channels-last storage. out: [B, Z*C, X, Y] buffer; out_inner = X*Y writes that layout, 1 writes
-    cell-major [B, Z, X, Y, C] into it. ranks_bev and pixel_groups are the backward's (inputs so autograd saves them)."""
+    cell-major [B, Z, X, Y, C] into it. pixel_groups are the backward's (inputs so autograd saves them)."""
     c = feats.shape[2]
     out = depth.new_zeros(_bev_out_shape(feats, bev_shape))  # cells no point reaches stay 0
     chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest = pool
@@ -496,14 +496,13 @@ def _bev_pool_op(
 
 
 @_bev_pool_op.register_fake
-def _(depth, feats, ranks_depth, ranks_feat, pool, pool_slots, ranks_bev, pixel_groups, bev_shape, out_inner):
+def _(depth, feats, ranks_depth, ranks_feat, pool, pool_slots, pixel_groups, bev_shape, out_inner):
     return depth.new_empty(_bev_out_shape(feats, bev_shape))
 
 
 @torch.library.custom_op("attbev::bev_pool_backward", mutates_args=())
 def _bev_pool_backward_op(
-    grad_out: Tensor, depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, ranks_bev: Tensor,
-    pixel_groups: List[Tensor], out_inner: int,
+    grad_out: Tensor, depth: Tensor, feats: Tensor, pixel_groups: List[Tensor], out_inner: int,
 ) -> Tuple[Tensor, Tensor]:
     """(grad_depth like depth, grad_feats with feats' channels-last storage)."""
     c = feats.shape[2]
@@ -516,10 +515,10 @@ def _bev_pool_backward_op(
     pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths = pixel_groups
     wt = _warp.wp_dtype(depth.dtype)
     with _warp.stream_scope(depth):
+        width = depth.shape[2]  # D: a pixel has at most one point per depth bin
         _warp.launch(
-            K.BEV_POOL_BACKWARD_DEPTH[wt], ranks_depth.shape[0],
-            [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), ranks_depth, ranks_feat, ranks_bev, c], [_flat(grad_depth)],
-            depth,
+            K.BEV_POOL_BACKWARD_DEPTH[wt], (pixel_starts.shape[0], width),
+            [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), *pixel_groups, c, width], [_flat(grad_depth)], depth,
         )
         _warp.launch(
             K.BEV_POOL_BACKWARD_FEATS[wt], (pixel_starts.shape[0], -(-c // 4)),
@@ -530,23 +529,21 @@ def _bev_pool_backward_op(
 
 
 @_bev_pool_backward_op.register_fake
-def _(grad_out, depth, feats, ranks_depth, ranks_feat, ranks_bev, pixel_groups, out_inner):
+def _(grad_out, depth, feats, pixel_groups, out_inner):
     return torch.empty_like(depth), torch.empty_like(feats)
 
 
 def _bev_pool_setup(ctx, inputs, output):
-    depth, feats, ranks_depth, ranks_feat, _pool, _slots, ranks_bev, pixel_groups, _bev_shape, out_inner = inputs
-    ctx.save_for_backward(depth, feats, ranks_depth, ranks_feat, ranks_bev, *pixel_groups)
+    depth, feats, _ranks_depth, _ranks_feat, _pool, _slots, pixel_groups, _bev_shape, out_inner = inputs
+    ctx.save_for_backward(depth, feats, *pixel_groups)
     ctx.out_inner = out_inner
 
 
 def _bev_pool_backward(ctx, grad_out):
-    depth, feats, ranks_depth, ranks_feat, ranks_bev, *pixel_groups = ctx.saved_tensors
-    grad_depth, grad_feats = torch.ops.attbev.bev_pool_backward(
-        grad_out, depth, feats, ranks_depth, ranks_feat, ranks_bev, pixel_groups, ctx.out_inner
-    )
+    depth, feats, *pixel_groups = ctx.saved_tensors
+    grad_depth, grad_feats = torch.ops.attbev.bev_pool_backward(grad_out, depth, feats, pixel_groups, ctx.out_inner)
     # The schedule and pixel groups are lists of tensors: their gradients are lists too.
-    return grad_depth, grad_feats, None, None, [None] * 6, None, None, [None] * 4, None, None
+    return grad_depth, grad_feats, None, None, [None] * 6, None, [None] * 4, None, None
 
 
 _bev_pool_op.register_autograd(_bev_pool_backward, setup_context=_bev_pool_setup)

@@ -10,7 +10,7 @@
 # (gather_conv: each thread sums its output site's K inputs for 4 output
 # channels in a fixed order, so no columns are materialised and no atomics
 # are used: bit-identical results), and the ordered sum of the per-pair GEMM
-# rows of the pairs algorithm (sum_pair_rows).
+# rows of the pairs algorithm (sum_pair_rows) and its row gather.
 ###########################################################################
 
 from typing import Any
@@ -169,6 +169,19 @@ def sum_pair_rows(
     for t in range(starts[r], starts[r + 1]):
         acc += out.dtype(products[order[t], c])
     out[r, c] = acc
+
+
+@wp.kernel
+def gather_rows(
+    x: wp.array2d[wp.vec4i],
+    index: wp.array[wp.int64],
+    # outputs
+    out: wp.array2d[wp.vec4i],
+):
+    """out[p] = x[index[p]] for rows of 16-byte units (the bits of any dtype): the threads of one row copy
+    it with coalesced 16-byte loads and stores."""
+    p, u = wp.tid()
+    out[p, u] = x[index[p], u]
 
 
 # Typed instances, created before any launch (one module build): data dtype T, accumulator dtype A.

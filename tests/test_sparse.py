@@ -209,8 +209,18 @@ def test_pair_sums_kernel_matches_index_add(device, dtype):
     assert torch.equal(pairs.outputs[pairs.by_output.long()], pairs.outputs.sort().values)
     products = torch.randn((pairs.outputs.shape[0], 5), device=device).to(dtype)
     acc = torch.float64 if dtype == torch.float64 else torch.float32
-    want = products.new_zeros((kmap.shape[1], 5), dtype=acc).index_add_(0, pairs.outputs, products.to(acc))
-    assert torch.equal(sparse_ops._sum_pair_rows(products, pairs.by_output, pairs.output_starts), want)
+    # CPU's index_add_ is serial in pair order (CUDA's races with atomics: not a reference)
+    want = torch.zeros((kmap.shape[1], 5), dtype=acc).index_add_(0, pairs.outputs.cpu(), products.cpu().to(acc))
+    assert torch.equal(sparse_ops._sum_pair_rows(products, pairs.by_output, pairs.output_starts).cpu(), want)
+
+
+@pytest.mark.parametrize("dtype, channels", [(torch.float32, 8), (torch.float16, 24), (torch.float64, 2), (torch.float32, 3)])
+def test_gather_rows(device, dtype, channels):
+    """The Warp row gather (rows of whole 16-byte units; 3 float32 channels take index_select) = index_select."""
+    x = torch.randn((50, channels), device=device).to(dtype)
+    index = torch.randint(0, 50, (200,), device=device)
+    assert torch.equal(sparse_ops._gather_rows(x, index), x.index_select(0, index))
+    assert sparse_ops._gather_rows(x[:0], index[:0]).shape == (0, channels)
 
 
 def test_pairs_backward_without_input_order(device):

@@ -87,8 +87,9 @@ def arg(t: torch.Tensor, inner: int = 0) -> array_t:
     tensors until its launches are queued, and torch's allocator orders any reuse on
     the same stream.
     """
-    if inner and t.dtype not in (torch.float32, torch.float64):  # a half tensor would misalign float32 elements
-        raise TypeError(f"a [..., {', '.join(['n'] * inner)}] vector/matrix argument must be float32 or float64, got {t.dtype}")
+    if inner and t.dtype not in (torch.float32, torch.float64, torch.int32):  # a half tensor would misalign them
+        raise TypeError(f"a [..., {', '.join(['n'] * inner)}] vector/matrix argument must be float32, float64 or int32, "
+                        f"got {t.dtype}")
     size = t.element_size()
     ndim = t.dim() - inner
     return array_t(t.data_ptr(), 0, ndim, t.shape[:ndim], [s * size for s in t.stride()[:ndim]])

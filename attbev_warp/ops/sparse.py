@@ -202,7 +202,7 @@ def kernel_pairs(kmap: Tensor, num_inputs: int | None = None) -> KernelPairs:
 
 
 ALGORITHMS = ("auto", "fused", "pairs", "gather_gemm")
-FUSED_MAX_MACS = 64 * 64  # "auto" on CUDA: the fused kernel up to this Cin * Cout, pairs above (H100: bench/RESULTS.md)
+FUSED_MAX_MACS = 32 * 32  # "auto" on CUDA: the fused kernel up to this Cin * Cout, pairs above (H100: bench/RESULTS.md)
 
 
 def resolve_algorithm(algorithm: str, device_type: str, in_channels: int, out_channels: int) -> str:
@@ -385,6 +385,20 @@ def _sum_pair_rows(products: Tensor, order: Tensor, starts: Tensor) -> Tensor:
     return out
 
 
+def _gather_rows(x: Tensor, index: Tensor) -> Tensor:
+    """x[index] for x [M, C] and int64 index [P]: the Warp kernel ``gather_rows`` (16 bytes per thread, any dtype)
+    when a row is a whole number of 16-byte units, else ``index_select`` (torch's, at ~1/5 of the H200's bandwidth
+    for these rows)."""
+    units, rest = divmod(x.shape[1] * x.element_size(), 16)
+    if rest or units == 0 or x.shape[0] == 0:
+        return x.index_select(0, index)
+    out = x.new_empty((index.shape[0], x.shape[1]))
+    src, dst = x.view(torch.int32).view(x.shape[0], units, 4), out.view(torch.int32).view(-1, units, 4)
+    with _warp.stream_scope(x):
+        _warp.launch(K.gather_rows, (index.shape[0], units), [_warp.arg(src, 1), index], [_warp.arg(dst, 1)], x)
+    return out
+
+
 def _pairs_conv(x: Tensor, weight: Tensor, targets: Tensor, sources: Tensor, counts: List[int], order: Tensor,
                 starts: Tensor) -> Tensor:
     """[M, Cout] = sum over the pairs p of each offset k, k ascending, of x[sources[p]] @ weight[k] into row
@@ -401,7 +415,7 @@ def _pairs_conv(x: Tensor, weight: Tensor, targets: Tensor, sources: Tensor, cou
             if j > i:
                 out.index_add_(0, targets[i:j], (x[sources[i:j]] @ weight[k]).to(acc))
         return out.to(x.dtype)
-    rows = x.index_select(0, sources)
+    rows = _gather_rows(x, sources)
     products = rows.new_empty((rows.shape[0], weight.shape[2]))
     for k, i, j in _groups(counts):
         if j > i:
@@ -434,11 +448,11 @@ def _pairs_setup(ctx, inputs, output):
 def _pairs_backward(ctx, grad_out):
     features, weight, outputs, inputs, by_input, input_starts = ctx.saved_tensors
     grad_out = grad_out.to(features.dtype).contiguous()
-    with torch.autocast(features.device.type, enabled=False):
-        # The same pairs the other way: d features[i] = sum over the pairs (o, i) of grad_out[o] @ weight[:, k].
-        grad_features = _pairs_conv(grad_out, weight.permute(1, 0, 2), inputs, outputs, ctx.counts, by_input,
-                                    input_starts)
-        grad_weight = torch.stack([grad_out[outputs[i:j]].T @ features[inputs[i:j]] for _, i, j in _groups(ctx.counts)], 1)
+    # The same pairs the other way (through the op, so traced graphs stay opaque to the Warp launches):
+    # d features[i] = sum over the pairs (o, i) of offset k of grad_out[o] @ weight[:, k], in offset order.
+    grad_features = torch.ops.attbev.sparse_conv_pairs(grad_out, weight.transpose(0, 2), inputs, outputs, ctx.counts,
+                                                       by_input, input_starts, None, None)
+    grad_weight = torch.stack([grad_out[outputs[i:j]].T @ features[inputs[i:j]] for _, i, j in _groups(ctx.counts)], 1)
     return grad_features, grad_weight.to(weight.dtype), None, None, None, None, None, None, None
 
 

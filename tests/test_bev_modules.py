@@ -105,7 +105,7 @@ def test_swin_shift_mask_regions():
 
 
 def test_window_attention_is_mmdets_formula():
-    """WindowMSA (one fused scaled_dot_product_attention) = mmdet's explicit softmax(q k^T * scale + bias + mask) v,
+    """WindowMSA = mmdet's explicit softmax(q k^T * scale + bias + mask) v,
     with and without the shift mask, in float64."""
     torch.manual_seed(0)
     attn = ShiftWindowMSA(dims=12, heads=3, window=7, shift=3).double()

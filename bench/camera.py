@@ -39,7 +39,7 @@ def cases(device: torch.device) -> list[Case]:
     size = "6x118x32x88, C=80, 360^2"
     feats_cl = feats.detach().permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
     _, gz, gx, gy = plan.bev_shape
-    plane_major = [plan.ranks_depth, plan.ranks_feat, plan.pool, plan.ranks_bev, plan.pixel_groups, list(plan.bev_shape), gx * gy]
+    plane_major = [plan.ranks_depth, plan.ranks_feat, plan.pool, plan.pixel_groups, list(plan.bev_shape), gx * gy]
     return [
         # The (c, x, y)-plane writes of the earlier layout against the cell-major (channels_last) rows of now.
         Case("bev_pool fwd cell-major out (vs C-plane writes)", size, lambda: camera.bev_pool(depth.detach(), feats.detach(), plan),

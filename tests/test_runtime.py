@@ -95,6 +95,17 @@ def test_cli_bench_ops_writes_table_and_json(tmp_path, capsys):
     assert all(r["ours"] > 0 and r["unit"] == "us" for r in rows)  # CPU rows: wall time only
 
 
+def test_cli_bench_camera_family_runs_every_case(tmp_path):
+    """Every camera case and its reference runs (one call each, full size: ~30 s on 2 cores); a reference that
+    fell behind an op's signature once broke only on the GPU machine."""
+    path = tmp_path / "bench.json"
+    assert cli.main(["bench", "ops", "--family", "camera", "--iters", "1", "--json", str(path)]) == 0
+    rows = json.loads(path.read_text())["rows"]
+    assert {r["op"] for r in rows} >= {"bev_pool fwd", "bev_pool fwd+bwd", "bev_pool_plan", "frustum_geometry",
+                                       "points_to_depth", "bev_pool fwd cell-major out (vs C-plane writes)"}
+    assert all(r["ours"] > 0 and (r["reference"] is None or r["reference"] > 0) for r in rows)
+
+
 def test_cli_rejects_unknown_family(capsys):
     assert cli.main(["bench", "ops", "--family", "nope"]) == 2
     assert "unknown family" in capsys.readouterr().err

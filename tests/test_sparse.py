@@ -197,6 +197,8 @@ def test_fused_and_gather_gemm_agree(device, dtype):
     other = sparse_ops.kernel_pairs(kmap[:26])  # the pairs of another map
     with pytest.raises(ValueError, match="pairs must be kernel_pairs"):
         sparse_ops.sparse_conv(x.features, weight, kmap, "pairs", other)
+    with pytest.raises(ValueError, match="pairs were ordered for"):
+        sparse_ops.sparse_conv(x.features, weight, kmap, "pairs", sparse_ops.kernel_pairs(kmap, x.features.shape[0] + 1))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.float64])

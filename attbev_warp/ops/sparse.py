@@ -202,7 +202,7 @@ def kernel_pairs(kmap: Tensor, num_inputs: int | None = None) -> KernelPairs:
 
 
 ALGORITHMS = ("auto", "fused", "pairs", "gather_gemm")
-FUSED_MAX_MACS = 32 * 32  # "auto" on CUDA: the fused kernel up to this Cin * Cout, pairs above (H100: bench/RESULTS.md)
+FUSED_MAX_MACS = 32 * 32  # "auto" on CUDA: the fused kernel up to this Cin * Cout, pairs above (sweep: bench/RESULTS.md)
 
 
 def resolve_algorithm(algorithm: str, device_type: str, in_channels: int, out_channels: int) -> str:
@@ -265,6 +265,9 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
             raise ValueError(f"pairs must be kernel_pairs(kmap) ({kmap.shape[0]} offsets, {kmap.shape[1]} outputs), got "
                              f"{len(pairs.counts)} offsets, {pairs.output_starts.shape[0] - 1} outputs and "
                              f"{pairs.outputs.shape[0]} pairs for {sum(pairs.counts)} counted")
+        if pairs.input_starts is not None and pairs.input_starts.shape[0] != features.shape[0] + 1:
+            raise ValueError(f"pairs were ordered for {pairs.input_starts.shape[0] - 1} inputs, features has "
+                             f"{features.shape[0]} rows")
         return torch.ops.attbev.sparse_conv_pairs(features, weight, *pairs)
     return torch.ops.attbev.sparse_conv(features, weight, kmap.contiguous(), algorithm)
 

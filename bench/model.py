@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import statistics
 
 import torch
@@ -78,12 +79,13 @@ def main(args) -> int:
         for amp in args.amp:
             r = run(model, batch, device, amp, which == "reference", iters)
             rows.append({"ops": which, "amp": amp, **r})
-            print(f"\n[{which} ops, amp {amp}] {r['ms']:.1f} ms, peak memory {r['peak_mb']:.0f} MB")
+            memory = "not measured on CPU" if math.isnan(r["peak_mb"]) else f"{r['peak_mb']:.0f} MB"
+            print(f"\n[{which} ops, amp {amp}] {r['ms']:.1f} ms, peak memory {memory}")
             print(f"Overall fps: {1000 / r['ms']:.2f} img / s, times per image: {r['ms']:.1f} ms / img")
     names = list(rows[0]["stages_ms"])
     head = " | ".join(f"{r['ops']} {r['amp']}" for r in rows)
     print(f"\n| stage (ms, StageTimer) | {head} |\n| --- |" + " ---: |" * len(rows))
-    for name in names + ["sum of stages", "latency", "peak memory MB"]:
+    for name in names + ["sum of stages", "latency"] + (["peak memory MB"] if device.type == "cuda" else []):
         if name == "sum of stages":
             vals = [sum(r["stages_ms"].values()) for r in rows]
         elif name == "latency":

@@ -158,6 +158,7 @@ def test_cli_bench_model_smoke(tmp_path, capsys):
     assert cli.main(args) == 0
     out = capsys.readouterr().out
     assert out.count("Overall fps: ") == 2 and "ms / img" in out and "| sparse encoder |" in out
+    assert "peak memory not measured on CPU" in out and "nan" not in out
     rows = json.loads(path.read_text())["rows"]
     assert [r["ops"] for r in rows] == ["warp", "reference"]
     assert all(r["ms"] > 0 and r["stages_ms"]["view transform"] > 0 for r in rows)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import statistics
 
 import torch
@@ -74,18 +73,18 @@ def main(args) -> int:
     npts = batch["points"][0].shape[0]
     print(f"{args.preset} on {device}, B = 1, 6 cameras, {npts:,} points ({args.sweeps} sweeps), random weights "
           f"(timing only), upload + predict, median of {iters}")
-    rows = []
+    rows, measured = [], device.type == "cuda"  # peak memory: CUDA only (nan on CPU)
     for which in args.ops:
         for amp in args.amp:
             r = run(model, batch, device, amp, which == "reference", iters)
             rows.append({"ops": which, "amp": amp, **r})
-            memory = "not measured on CPU" if math.isnan(r["peak_mb"]) else f"{r['peak_mb']:.0f} MB"
+            memory = f"{r['peak_mb']:.0f} MB" if measured else "not measured on CPU"
             print(f"\n[{which} ops, amp {amp}] {r['ms']:.1f} ms, peak memory {memory}")
             print(f"Overall fps: {1000 / r['ms']:.2f} img / s, times per image: {r['ms']:.1f} ms / img")
     names = list(rows[0]["stages_ms"])
     head = " | ".join(f"{r['ops']} {r['amp']}" for r in rows)
     print(f"\n| stage (ms, StageTimer) | {head} |\n| --- |" + " ---: |" * len(rows))
-    for name in names + ["sum of stages", "latency"] + (["peak memory MB"] if device.type == "cuda" else []):
+    for name in names + ["sum of stages", "latency"] + (["peak memory MB"] if measured else []):
         if name == "sum of stages":
             vals = [sum(r["stages_ms"].values()) for r in rows]
         elif name == "latency":

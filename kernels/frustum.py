@@ -376,10 +376,9 @@ def group_by_pixel(
 @wp.kernel
 def project_points_nearest(
     points: wp.array2d[float],
-    sample: wp.array[wp.int32],
+    b: int,
     cameras: int,
-    undo_lidar_rot: wp.array[wp.mat33],
-    lidar_trans: wp.array[wp.vec3],
+    lidar_aug: wp.array[wp.mat44],
     lidar2image: wp.array[wp.mat44],
     img_aug: wp.array[wp.mat44],
     height: int,
@@ -387,10 +386,13 @@ def project_points_nearest(
     # outputs
     depth: wp.array2d[float],
 ):
-    """Keep the nearest point per pixel: depth starts at +inf and takes an atomic min (order-independent)."""
+    """Point i of sample b's cloud (x, y, z in its first columns) into camera n: undo the LiDAR augmentation,
+    project, apply the image augmentation; the nearest point per pixel is kept (depth starts at +inf and takes
+    an atomic min: order-independent)."""
     i, n = wp.tid()
-    b = sample[i]
-    p = undo_lidar_rot[b] @ (wp.vec3(points[i, 0], points[i, 1], points[i, 2]) - lidar_trans[b])
+    aug = lidar_aug[b]
+    undo = wp.inverse(wp.mat33(aug[0, 0], aug[0, 1], aug[0, 2], aug[1, 0], aug[1, 1], aug[1, 2], aug[2, 0], aug[2, 1], aug[2, 2]))
+    p = undo @ (wp.vec3(points[i, 0], points[i, 1], points[i, 2]) - wp.vec3(aug[0, 3], aug[1, 3], aug[2, 3]))
     m = lidar2image[b * cameras + n]
     q = wp.vec3(
         m[0, 0] * p[0] + m[0, 1] * p[1] + m[0, 2] * p[2] + m[0, 3],

@@ -275,13 +275,12 @@ def test_opcheck(device):
         torch.ops.attbev.bev_pool_backward,
         (torch.randn_like(out), depth.detach(), feats_cl.detach(), list(plan.pixel_groups), 40 * 40),
     )
-    xyz = torch.randn(200, 3, device=device) * 10
-    sample = torch.zeros(200, dtype=torch.int32, device=device)
+    clouds = [torch.randn(200, 5, device=device) * 10, torch.randn(50, 4, device=device) * 10]
     eye = torch.eye(4, device=device)
     torch.library.opcheck(
         torch.ops.attbev.points_to_depth,
-        (xyz, sample, eye[None, :3, :3].contiguous(), torch.zeros(1, 3, device=device), eye.expand(2, 4, 4).contiguous(),
-         eye.expand(2, 4, 4).contiguous(), 2, 16, 16),
+        (clouds, eye.expand(2, 4, 4).contiguous(), eye.expand(4, 4, 4).contiguous(), eye.expand(4, 4, 4).contiguous(),
+         2, 16, 16),
     )
 
 

@@ -617,42 +617,38 @@ def points_to_depth(
     for i, p in enumerate(points):
         _checks.points(f"points[{i}]", p)
         _checks.tensor(f"points[{i}]", p, device=dev)
-    xyz = torch.cat([p[:, :3].float() for p in points]) if b else torch.empty((0, 3), device=dev)
-    sample = torch.repeat_interleave(torch.arange(b, device=dev, dtype=torch.int32),
-                                     torch.tensor([len(p) for p in points], device=dev))
     h, w = (int(v) for v in image_size)
-    with _checks.full_precision(lidar_aug):
-        undo_rot = torch.inverse(lidar_aug[:, :3, :3].float()).contiguous()
-        trans = lidar_aug[:, :3, 3].float().contiguous()
     depth = torch.ops.attbev.points_to_depth(
-        xyz, sample, undo_rot, trans, lidar2image.float().reshape(b * n, 4, 4).contiguous(),
-        img_aug.float().reshape(b * n, 4, 4).contiguous(), n, h, w,
+        [p if p.dtype == torch.float32 else p.float() for p in points], lidar_aug.float().contiguous(),
+        lidar2image.float().reshape(b * n, 4, 4).contiguous(), img_aug.float().reshape(b * n, 4, 4).contiguous(), n, h, w,
     )
     return depth.view(b, n, 1, h, w)
 
 
 @torch.library.custom_op("attbev::points_to_depth", mutates_args=())
 def _points_to_depth_op(
-    xyz: Tensor, sample: Tensor, undo_rot: Tensor, trans: Tensor, lidar2image: Tensor, img_aug: Tensor,
-    cameras: int, height: int, width: int,
+    points: List[Tensor], lidar_aug: Tensor, lidar2image: Tensor, img_aug: Tensor, cameras: int, height: int, width: int,
 ) -> Tensor:
-    depth = torch.full((lidar2image.shape[0], height * width), float("inf"), device=xyz.device)
-    with _warp.stream_scope(xyz):
-        _warp.launch(
-            K.project_points_nearest,
-            (xyz.shape[0], cameras),
-            [xyz, sample, cameras, _warp.arg(undo_rot, 2), _warp.arg(trans, 1), _warp.arg(lidar2image, 2),
-             _warp.arg(img_aug, 2), height, width],
-            [depth],
-            xyz,
-        )
-        _warp.launch(K.clear_empty_pixels, tuple(depth.shape), [], [depth], xyz)
+    """One launch per cloud, reading its x, y, z columns in place (any row stride): no concatenated copy, no
+    per-point sample ids, and lidar_aug is inverted in the kernel (no host sync)."""
+    depth = torch.full((lidar2image.shape[0], height * width), float("inf"), device=lidar2image.device)
+    with _warp.stream_scope(depth):
+        for i, cloud in enumerate(points):
+            _warp.launch(
+                K.project_points_nearest,
+                (cloud.shape[0], cameras),
+                [cloud, i, cameras, _warp.arg(lidar_aug, 2), _warp.arg(lidar2image, 2), _warp.arg(img_aug, 2), height,
+                 width],
+                [depth],
+                depth,
+            )
+        _warp.launch(K.clear_empty_pixels, tuple(depth.shape), [], [depth], depth)
     return depth
 
 
 @_points_to_depth_op.register_fake
-def _(xyz, sample, undo_rot, trans, lidar2image, img_aug, cameras, height, width):
-    return xyz.new_empty((lidar2image.shape[0], height * width))
+def _(points, lidar_aug, lidar2image, img_aug, cameras, height, width):
+    return lidar2image.new_empty((lidar2image.shape[0], height * width))
 
 
 def points_to_depth_reference(

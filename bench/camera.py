@@ -37,6 +37,7 @@ def cases(device: torch.device) -> list[Case]:
         return run
 
     size = "6x118x32x88, C=80, 360^2"
+    depth_h, feats_h = depth.detach().half(), feats.detach().half()
     feats_cl = feats.detach().permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
     _, gz, gx, gy = plan.bev_shape
     plane_major = [plan.ranks_depth, plan.ranks_feat, plan.pool, plan.pixel_groups, list(plan.bev_shape), gx * gy]
@@ -53,6 +54,9 @@ def cases(device: torch.device) -> list[Case]:
              lambda: camera.bev_pool_reference(depth.detach(), feats.detach(), geometry)),
         Case("bev_pool fwd (vs v2-style)", size, lambda: camera.bev_pool(depth.detach(), feats.detach(), plan),
              lambda: _bev_pool_v2_style(depth.detach(), feats.detach(), plan)),
+        # Under autocast the depth net hands over half tensors: read as they are (half the bytes), summed in float32.
+        Case("bev_pool fwd fp16 inputs (vs fp32)", size, lambda: camera.bev_pool(depth_h, feats_h, plan),
+             lambda: camera.bev_pool(depth.detach(), feats.detach(), plan)),
         Case("bev_pool fwd+bwd", size, fwd_bwd(lambda: camera.bev_pool(depth, feats, plan)),
              fwd_bwd(lambda: camera.bev_pool_reference(depth, feats, geometry))),
         Case("points_to_depth", f"{points[0].shape[0] // 1000}k pts x 6 cams",

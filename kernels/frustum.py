@@ -167,16 +167,22 @@ def split_offset(index: int, inner: int, channels: int) -> int:
 
 @wp.func
 def store_chunk(acc: Any, dest: int, c: int, channels: int, inner: int, out: wp.array[Any], partial: wp.array2d[Any]):
-    """Channels c..c+3 (those < channels) of a chunk's sum go to its run's item (dest >= 0) or, for a run of
-    several chunks, to its slot -1 - dest."""
+    """Channels c..c+3 (those < channels) of a chunk's sum go to its run's item (dest >= 0, in out's dtype) or,
+    for a run of several chunks, to its slot -1 - dest (the accumulator dtype)."""
     n = wp.min(channels - c, 4)
     if dest >= 0:
         o = split_offset(dest, inner, channels) + c * inner
         for i in range(n):
-            out[o + i * inner] = acc[i]
+            out[o + i * inner] = out.dtype(acc[i])
     else:
         for i in range(n):
             partial[-1 - dest, c + i] = acc[i]
+
+
+@wp.func
+def depth_feat(d: Any, f: Any, like: Any) -> Any:
+    """d * f (a scalar times a 4-vector) in the dtype of the accumulator ``like``."""
+    return wp.vector(f, dtype=like.dtype) * like.dtype(d)
 
 
 @wp.kernel
@@ -196,7 +202,9 @@ def bev_pool_forward(
 ):
     """Sum of depth * feats[pixel, c..c+3] over one chunk of a cell's points, one thread per (chunk, 4 channels).
 
-    feats is channels-last, as 4-vectors [pixels * C4] (channels padded to C4 * 4), so a thread
+    depth, feats and out of dtype T, summed in partial's dtype A (float32 for half types: they are read
+    as they are, half the bytes of float32). feats is channels-last, as 4-vectors [pixels * C4] (channels
+    padded to C4 * 4), so a thread
     loads its 4 channels at once and the threads of a chunk read one coalesced row; the ranks
     and depth of a point are loaded once per 4 channels. Four points are loaded before any is
     used (a thread stalls at a load's first use). out is a flat [outer, C, out_inner] buffer:
@@ -206,18 +214,18 @@ def bev_pool_forward(
     c4 = (channels + 3) / 4
     k = chunk_start[j]
     end = k + chunk_length[j]
-    acc = feats.dtype(0.0)
+    acc = wp.vector(length=4, dtype=partial.dtype)
     while k + 3 < end:
         d0, d1, d2, d3 = ranks_depth[k], ranks_depth[k + 1], ranks_depth[k + 2], ranks_depth[k + 3]
         f0, f1, f2, f3 = ranks_feat[k], ranks_feat[k + 1], ranks_feat[k + 2], ranks_feat[k + 3]
-        v0 = depth[d0] * feats[f0 * c4 + g]
-        v1 = depth[d1] * feats[f1 * c4 + g]
-        v2 = depth[d2] * feats[f2 * c4 + g]
-        v3 = depth[d3] * feats[f3 * c4 + g]
+        v0 = depth_feat(depth[d0], feats[f0 * c4 + g], acc)
+        v1 = depth_feat(depth[d1], feats[f1 * c4 + g], acc)
+        v2 = depth_feat(depth[d2], feats[f2 * c4 + g], acc)
+        v3 = depth_feat(depth[d3], feats[f3 * c4 + g], acc)
         acc = acc + v0 + v1 + v2 + v3
         k += 4
     while k < end:
-        acc += depth[ranks_depth[k]] * feats[ranks_feat[k] * c4 + g]
+        acc += depth_feat(depth[ranks_depth[k]], feats[ranks_feat[k] * c4 + g], acc)
         k += 1
     store_chunk(acc, chunk_dest[j], g * 4, channels, out_inner, out, partial)
 
@@ -236,10 +244,10 @@ def sum_chunk_partials(
     """A run of several chunks: its slots summed in chunk order (a fixed order, so bit-identical results)."""
     r, c = wp.tid()
     first = run_slot[r]
-    acc = out.dtype(0.0)
+    acc = partial.dtype(0.0)
     for s in range(first, first + run_slots[r]):
         acc += partial[s, c]
-    out[split_offset(run_dest[r], inner, channels) + c * inner] = acc
+    out[split_offset(run_dest[r], inner, channels) + c * inner] = out.dtype(acc)
 
 
 @wp.func
@@ -419,17 +427,18 @@ def clear_empty_pixels(
         depth[cam, px] = 0.0
 
 
-# Typed instances of the generic kernels, created before any launch (one module build).
+# Typed instances of the generic kernels, created before any launch (one module build). The forward reads
+# half types as they are (data dtype T, float32 accumulator A); the backward runs in float32 or float64.
 FLOAT_TYPES = (wp.float32, wp.float64)
+POOL_TYPES = ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32), (wp.float64, wp.float64))
 VEC4 = {wp.float32: wp.vec4f, wp.float64: wp.vec4d}
 BEV_POOL_FORWARD = {
-    t: wp.overload(
-        bev_pool_forward, {"depth": wp.array[t], "feats": wp.array[VEC4[t]], "out": wp.array[t], "partial": wp.array2d[t]}
-    )
-    for t in FLOAT_TYPES
+    t: wp.overload(bev_pool_forward, {"depth": wp.array[t], "feats": wp.array[wp.types.vector(4, t)], "out": wp.array[t],
+                                      "partial": wp.array2d[a]})
+    for t, a in POOL_TYPES
 }
 SUM_CHUNK_PARTIALS = {
-    t: wp.overload(sum_chunk_partials, {"partial": wp.array2d[t], "out": wp.array[t]}) for t in FLOAT_TYPES
+    t: wp.overload(sum_chunk_partials, {"partial": wp.array2d[a], "out": wp.array[t]}) for t, a in POOL_TYPES
 }
 BEV_POOL_BACKWARD_DEPTH = {
     t: wp.overload(

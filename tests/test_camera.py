@@ -103,6 +103,23 @@ def test_bev_pool_z_layout_and_channels_last(device):
     torch.testing.assert_close(camera.bev_pool(depth, feats[:, :, ::2], plan), want[:, [c for z in range(3) for c in range(z * 5, z * 5 + 5, 2)]])
 
 
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_bev_pool_half_inputs(device, dtype):
+    """Half inputs are read as they are and summed in float32: exactly the float32 pool of their float32 values,
+    rounded once; the backward is the float32 one, rounded."""
+    rig = random_rig(1, 2)
+    geometry = camera.frustum_geometry_reference(*rig, **SMALL).to(device)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS, chunk=2)  # runs of several chunks: float32 partial sums
+    depth, feats = (t.to(dtype).requires_grad_(True) for t in pool_inputs(geometry, c=8, device=device))
+    wide = [t.detach().float().requires_grad_(True) for t in (depth, feats)]
+    got, want = camera.bev_pool(depth, feats, plan), camera.bev_pool(*wide, plan)
+    assert got.dtype == dtype and torch.equal(got, want.to(dtype))
+    grad = torch.randn(got.shape, device=device).to(dtype)
+    got.backward(grad)
+    want.backward(grad.float())
+    assert torch.equal(depth.grad, wide[0].grad.to(dtype)) and torch.equal(feats.grad, wide[1].grad.to(dtype))
+
+
 def test_bevfusion_truncation_quirk():
     """.long() truncates toward zero: a point just below the lower bound lands in cell 0 only when exact."""
     geometry = torch.tensor([-20.5, 0.2, 0.0]).view(1, 1, 1, 1, 1, 3)

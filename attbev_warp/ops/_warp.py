@@ -87,9 +87,10 @@ def arg(t: torch.Tensor, inner: int = 0) -> array_t:
     tensors until its launches are queued, and torch's allocator orders any reuse on
     the same stream.
     """
-    if inner and t.dtype not in (torch.float32, torch.float64, torch.int32):  # a half tensor would misalign them
-        raise TypeError(f"a [..., {', '.join(['n'] * inner)}] vector/matrix argument must be float32, float64 or int32, "
-                        f"got {t.dtype}")
+    half_vec4 = inner == 1 and t.dtype in (torch.float16, torch.bfloat16) and t.shape[-1] == 4  # 8-byte vectors
+    if inner and t.dtype not in (torch.float32, torch.float64, torch.int32) and not half_vec4:
+        raise TypeError(f"a [..., {', '.join(['n'] * inner)}] vector/matrix argument must be float32, float64 or int32 "
+                        f"(or 4-vectors of a half type), got {t.dtype}")
     size = t.element_size()
     ndim = t.dim() - inner
     return array_t(t.data_ptr(), 0, ndim, t.shape[:ndim], [s * size for s in t.stride()[:ndim]])

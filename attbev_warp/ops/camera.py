@@ -28,8 +28,6 @@ from torch import Tensor
 from attbev_warp.kernels import frustum as K
 from attbev_warp.ops import _checks, _mode, _warp
 
-_NATIVE = (torch.float32, torch.float64)
-
 
 # --- frustum geometry ---------------------------------------------------------------------
 
@@ -414,8 +412,8 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
 
     Returns:
         [B, Z*C, X, Y] (channel z * C + c): out[b, z*C + c, x, y] = sum over the frustum points
-        in cell (x, y, z) of depth * feats[..., c]. float16/bfloat16 are pooled in float32 and
-        returned in their dtype. With one z cell the tensor is in ``torch.channels_last`` memory
+        in cell (x, y, z) of depth * feats[..., c]. float16/bfloat16 inputs are read as they are
+        (half the bytes), summed in float32 and returned in their dtype (the backward runs in float32). With one z cell the tensor is in ``torch.channels_last`` memory
         format (the kernel writes each cell's C channels as one row); use ``.contiguous()`` for
         NCHW storage. Differentiable in depth and feats; deterministic (fixed sum order, no float
         atomics) forward and backward.
@@ -441,14 +439,13 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
 
 def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: Schedule,
           pixel_groups: Sequence[Tensor], bev_shape: List[int], out_inner: int) -> Tensor:
-    """The bev_pool op in depth/feats' promoted dtype (half types pooled in float32); checks done by the callers."""
+    """The bev_pool op in depth/feats' promoted dtype (half types read as they are, summed in float32); checks done by
+    the callers."""
     dtype = torch.promote_types(depth.dtype, feats.dtype)
-    compute = dtype if dtype in _NATIVE else torch.float32
-    out = torch.ops.attbev.bev_pool(
-        depth.to(compute).contiguous(), _channels_last(feats.to(compute)), ranks_depth, ranks_feat, list(pool[:6]),
+    return torch.ops.attbev.bev_pool(
+        depth.to(dtype).contiguous(), _channels_last(feats.to(dtype)), ranks_depth, ranks_feat, list(pool[:6]),
         pool.slots, list(pixel_groups), bev_shape, out_inner,
     )
-    return out.to(dtype)
 
 
 def _bev_out_shape(feats: Tensor, bev_shape: List[int]) -> tuple[int, int, int, int]:
@@ -481,7 +478,7 @@ def _bev_pool_op(
     c = feats.shape[2]
     out = depth.new_zeros(_bev_out_shape(feats, bev_shape))  # cells no point reaches stay 0
     chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest = pool
-    partial = depth.new_empty((pool_slots, c))
+    partial = depth.new_empty((pool_slots, c), dtype=_checks.accumulator_dtype(depth.dtype))
     rows = _vec4_rows(feats, c)  # held until the launch is queued (a descriptor does not keep its tensor alive)
     wt = _warp.wp_dtype(depth.dtype)
     with _warp.stream_scope(depth):
@@ -541,7 +538,10 @@ def _bev_pool_setup(ctx, inputs, output):
 
 def _bev_pool_backward(ctx, grad_out):
     depth, feats, *pixel_groups = ctx.saved_tensors
-    grad_depth, grad_feats = torch.ops.attbev.bev_pool_backward(grad_out, depth, feats, pixel_groups, ctx.out_inner)
+    acc = _checks.accumulator_dtype(depth.dtype)  # the backward kernels run in float32 for half types
+    grad_depth, grad_feats = torch.ops.attbev.bev_pool_backward(grad_out.to(acc), depth.to(acc), feats.to(acc),
+                                                                pixel_groups, ctx.out_inner)
+    grad_depth, grad_feats = grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)
     # The schedule and pixel groups are lists of tensors: their gradients are lists too.
     return grad_depth, grad_feats, None, None, [None] * 6, None, [None] * 4, None, None
 

@@ -33,7 +33,7 @@ def cases(device: torch.device) -> list[Case]:
     m = coords.shape[0]
     x16 = SparseTensor(torch.randn((m, 16), device=device), coords, SHAPE, 1)
     subm = SubMConv3d(16, 16, 3, padding=1).to(device)
-    encoders = {a: BEVFusionSparseEncoder(algorithm=a).to(device).eval() for a in ("auto", "fused", "pairs")}
+    encoders = {a: BEVFusionSparseEncoder(algorithm=a).to(device).eval() for a in ("auto", "fused", "pairs", "gather_gemm")}
     for e in encoders.values():
         e.load_state_dict(encoders["auto"].state_dict())
     # A 128 x 128 window around the ego, where the dense conv3d is a fair reference.
@@ -50,10 +50,12 @@ def cases(device: torch.device) -> list[Case]:
         lmap = sparse_ops.kernel_map(sites, shape, sites, 3, 1, 1)
         pairs = sparse_ops.kernel_pairs(lmap)  # built once per map, as the layers do
         x, lw = torch.randn((sites.shape[0], c), device=device), torch.randn((c, 27, c), device=device) * 0.02
-        layers.append(Case(f"sparse_conv {c}->{c} subm3 level {level} pairs (vs fused)",
-                           f"{sites.shape[0] // 1000}k sites, {pairs.outputs.shape[0] // 1000}k pairs",
-                           lambda x=x, lw=lw, lmap=lmap, pairs=pairs: sparse_ops.sparse_conv(x, lw, lmap, "pairs", pairs),
-                           lambda x=x, lw=lw, lmap=lmap: sparse_ops.sparse_conv(x, lw, lmap, "fused")))
+        label = f"{sites.shape[0] // 1000}k sites, {pairs.outputs.shape[0] // 1000}k pairs"
+        run = {a: (lambda a=a, x=x, lw=lw, lmap=lmap, pairs=pairs: sparse_ops.sparse_conv(x, lw, lmap, a, pairs))
+               for a in ("pairs", "fused", "gather_gemm")}
+        layers.append(Case(f"sparse_conv {c}->{c} subm3 level {level} pairs (vs fused)", label, run["pairs"], run["fused"]))
+        layers.append(Case(f"sparse_conv {c}->{c} subm3 level {level} gather_gemm (vs pairs)", label, run["gather_gemm"],
+                           run["pairs"]))
     return [
         Case("sparse kernel_map subm3", size, lambda: sparse_ops.kernel_map(coords, SHAPE, coords, 3, 1, 1), None),
         Case("SubMConv3d 16->16", size, lambda: subm(x16), None),
@@ -66,6 +68,8 @@ def cases(device: torch.device) -> list[Case]:
         Case("BEVFusionSparseEncoder fwd all pairs (vs all fused)", size, lambda: _encode(encoders["pairs"], feats, coords),
              # the fused kernel on CPU is one Warp thread: minutes per call
              (lambda: _encode(encoders["fused"], feats, coords)) if device.type == "cuda" else None),
+        Case("BEVFusionSparseEncoder fwd all gather_gemm (vs all pairs)", size,
+             lambda: _encode(encoders["gather_gemm"], feats, coords), lambda: _encode(encoders["pairs"], feats, coords)),
         Case("BEVFusionSparseEncoder fwd fp16 autocast (vs fp32)", size,
              lambda: _encode(encoders["auto"], feats, coords, torch.float16), lambda: _encode(encoders["auto"], feats, coords)),
     ]

@@ -9,8 +9,9 @@
 # strided convolution; and the convolution itself through a kernel map
 # (gather_conv: each thread sums its output site's K inputs for 4 output
 # channels in a fixed order, so no columns are materialised and no atomics
-# are used: bit-identical results), and the ordered sum of the per-pair GEMM
-# rows of the pairs algorithm (sum_pair_rows) and its row gather.
+# are used: bit-identical results), the ordered sum of the per-pair GEMM
+# rows of the pairs algorithm (sum_pair_rows) and its row gather, and the
+# column gather of the gather-GEMM algorithm (gather_columns).
 ###########################################################################
 
 from typing import Any
@@ -182,6 +183,25 @@ def gather_rows(
     it with coalesced 16-byte loads and stores."""
     p, u = wp.tid()
     out[p, u] = x[index[p], u]
+
+
+@wp.kernel
+def gather_columns(
+    x: wp.array2d[wp.vec4i],
+    kernel_map: wp.array2d[wp.int32],
+    start: int,
+    # outputs
+    columns: wp.array3d[wp.vec4i],
+):
+    """columns[j, k] = x[kernel_map[k, start + j]], zeros where the map holds -1: the K inputs of output rows
+    start, start + 1, ... side by side, the left operand [rows, K * C] of one GEMM with the [K * C, Cout] weight.
+    Rows of 16-byte units (the bits of any dtype), written contiguously."""
+    j, k, u = wp.tid()
+    i = kernel_map[k, start + j]
+    v = wp.vec4i()
+    if i >= 0:
+        v = x[i, u]
+    columns[j, k, u] = v
 
 
 # Typed instances, created before any launch (one module build): data dtype T, accumulator dtype A.

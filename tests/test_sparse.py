@@ -134,7 +134,7 @@ def test_sparse_conv_op_gradcheck_determinism_and_opcheck(device, algorithm, blo
     monkeypatch.setattr(sparse_ops, "BLOCK_BYTES", block_bytes)
     x = random_sparse(device, shape=(5, 4, 3), c=2, density=0.4, seed=5)
     kmap = sparse_ops.kernel_map(x.indices, x.spatial_shape, x.indices, 3, 1, 1)
-    assert len(sparse_ops._blocks(x.features, kmap)) == (1 if block_bytes > 10**6 else -(-kmap.shape[1] // 2))
+    assert len(list(sparse_ops._column_blocks(x.features, kmap))) == (1 if block_bytes > 10**6 else -(-kmap.shape[1] // 2))
     feats = x.features.clone().requires_grad_(True)
     weight = torch.randn((3, 27, 2), dtype=torch.float64, device=device, requires_grad=True)
     conv = lambda f, w: sparse_ops.sparse_conv(f, w, kmap, algorithm)  # noqa: E731
@@ -223,6 +223,19 @@ def test_gather_rows(device, dtype, channels):
     index = torch.randint(0, 50, (200,), device=device)
     assert torch.equal(sparse_ops._gather_rows(x, index), x.index_select(0, index))
     assert sparse_ops._gather_rows(x[:0], index[:0]).shape == (0, channels)
+
+
+@pytest.mark.parametrize("dtype, channels", [(torch.float32, 8), (torch.float16, 16), (torch.float64, 2), (torch.float32, 5)])
+def test_column_blocks(device, dtype, channels, monkeypatch):
+    """gather_gemm's columns (Warp's gather_columns on CUDA for rows of whole 16-byte units, index_select of a
+    zero-padded copy otherwise) = the K inputs of each output side by side, zeros for -1, in blocks of rows."""
+    x = torch.randn((40, channels), device=device).to(dtype)
+    index = torch.randint(-1, 40, (6, 33), device=device, dtype=torch.int32)
+    want = torch.where(index.T[..., None] >= 0, x[index.T.long().clamp(min=0)], 0).reshape(33, -1)
+    monkeypatch.setattr(sparse_ops, "BLOCK_BYTES", 6 * channels * x.element_size() * 10)  # 10 rows per block
+    blocks = list(sparse_ops._column_blocks(x, index))
+    assert [(i, j) for i, j, _ in blocks] == [(0, 10), (10, 20), (20, 30), (30, 33)]
+    assert torch.equal(torch.cat([c for _, _, c in blocks]), want)
 
 
 def test_pairs_backward_without_input_order(device):

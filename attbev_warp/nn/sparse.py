@@ -1,8 +1,9 @@
 """Sparse 3D convolution (spconv-like API) on Warp kernel maps and torch GEMMs.
 
-Convolution is ``attbev_warp.ops.sparse.sparse_conv`` (its ``algorithm="auto"``: a fused Warp
-kernel for narrow layers on CUDA, per-offset GEMMs over the active pairs otherwise); kernel maps
-and pairs are built once per ``indice_key``. Every algorithm sums in a fixed order with no racing
+Convolution is ``attbev_warp.ops.sparse.sparse_conv`` (its ``algorithm="auto"``: on CUDA a fused
+Warp kernel for narrow layers and one GEMM over the gathered K inputs of each output site for the
+others, per-offset GEMMs over the active pairs on CPU); kernel maps and pairs are built once per
+``indice_key``. Every algorithm sums in a fixed order with no racing
 additions, so outputs and gradients are bit-identical run to run.
 """
 

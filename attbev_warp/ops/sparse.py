@@ -202,7 +202,7 @@ def kernel_pairs(kmap: Tensor, num_inputs: int | None = None) -> KernelPairs:
 
 
 ALGORITHMS = ("auto", "fused", "pairs", "gather_gemm")
-FUSED_MAX_MACS = 32 * 32  # "auto" on CUDA: the fused kernel up to this Cin * Cout, pairs above (sweep: bench/RESULTS.md)
+FUSED_MAX_MACS = 16 * 16  # "auto" on CUDA: the fused kernel up to this Cin * Cout, gather_gemm above (sweep: RESULTS.md)
 
 
 def resolve_algorithm(algorithm: str, device_type: str, in_channels: int, out_channels: int) -> str:
@@ -214,7 +214,7 @@ def resolve_algorithm(algorithm: str, device_type: str, in_channels: int, out_ch
     if algorithm != "auto":
         return algorithm
     if device_type == "cuda":
-        return "fused" if in_channels * out_channels <= FUSED_MAX_MACS else "pairs"
+        return "fused" if in_channels * out_channels <= FUSED_MAX_MACS else "gather_gemm"
     return "pairs"
 
 
@@ -235,10 +235,14 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
               pair order on CPU), offsets added in order (half inputs: each product row is rounded
               to their dtype, then accumulated in float32). Memory: P * (Cin + Cout) values for P
               pairs. The backward runs the same pairs the other way (no transposed map);
-            * ``"gather_gemm"``: the K inputs of each output row gathered into [rows, K * Cin] blocks
-              (at most BLOCK_BYTES each, zeros for inactive taps), one torch GEMM per block;
-            * ``"auto"`` (default): on CUDA ``fused`` while Cin * Cout <= FUSED_MAX_MACS, else ``pairs``;
-              on CPU ``pairs`` (Warp runs CPU kernels on one thread; torch's GEMM uses every core).
+            * ``"gather_gemm"``: the K inputs of each output row gathered side by side into
+              [rows, K * Cin] blocks (at most BLOCK_BYTES each, zeros for inactive taps; on CUDA the
+              Warp kernel ``gather_columns``), one torch GEMM per block with the [K * Cin, Cout]
+              weight. No pair list (so no host sync for its size) and no per-offset launches:
+              K * M_out rows gathered, inactive taps included;
+            * ``"auto"`` (default): on CUDA ``fused`` while Cin * Cout <= FUSED_MAX_MACS, else
+              ``gather_gemm``; on CPU ``pairs`` (Warp runs CPU kernels on one thread; torch's GEMM
+              uses every core, and the pairs skip the inactive taps).
         pairs: :func:`kernel_pairs` of ``kmap``, for ``pairs`` (built here when None).
 
     Returns:
@@ -272,33 +276,50 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
     return torch.ops.attbev.sparse_conv(features, weight, kmap.contiguous(), algorithm)
 
 
-BLOCK_BYTES = 64 << 20  # gathered input columns per GEMM block (memory bound of one convolution)
+# Gathered input columns per GEMM block: the memory bound of one convolution. One block covers each encoder layer
+# of the 10-sweep cloud (the largest, 719 MB in float32); the encoder took 22.1 / 20.7 / 18.9 ms fp32 with 64 MB /
+# 256 MB / 1 GB blocks (H200, bench/RESULTS.md).
+BLOCK_BYTES = 1 << 30
 
 
-def _columns(x: Tensor, index: Tensor, start: int, stop: int) -> Tensor:
-    """The gathered inputs of output rows [start, stop): [rows, K * C] with row j = (x[index[0, j]], ...,
-    x[index[K-1, j]]) and a zero row where index is -1 (x is zero-padded: x[-1] of the padded copy)."""
-    rows = index[:, start:stop].T.reshape(-1).long()
-    return x.index_select(0, torch.where(rows < 0, x.shape[0] - 1, rows)).view(stop - start, -1)
+def _units(x: Tensor) -> int:
+    """The number of 16-byte units in a row of x [M, C] when the Warp row kernels can move its rows, else 0."""
+    units, rest = divmod(x.shape[1] * x.element_size(), 16)
+    return units if rest == 0 and x.shape[0] > 0 else 0
 
 
-def _blocks(x: Tensor, index: Tensor) -> list[tuple[int, int]]:
-    """Row blocks [start, stop) of index's columns whose gathered columns of x fit BLOCK_BYTES."""
+def _column_blocks(x: Tensor, index: Tensor):
+    """Yield ``(start, stop, columns)`` for blocks of index's output rows whose gathered columns fit BLOCK_BYTES:
+    columns [rows, K * C] with row j = (x[index[0, j]], ..., x[index[K-1, j]]) and zeros where index is -1.
+
+    CUDA (rows of whole 16-byte units): the Warp kernel ``gather_columns``, one pass. Otherwise (and under
+    ``reference_ops``) ``index_select`` of a zero-padded copy of x (x[-1] of the copy for -1)."""
     k, rows = index.shape
     step = max(1, BLOCK_BYTES // max(k * x.shape[1] * x.element_size(), 1))
-    return [(i, min(i + step, rows)) for i in range(0, rows, step)]
-
-
-def _padded(x: Tensor) -> Tensor:
-    return torch.cat([x, x.new_zeros((1, x.shape[1]))])
+    # CPU: torch's gather runs on every core, Warp's on one; reference ops: plain torch
+    units = _units(x) if x.is_cuda and not _mode.reference() else 0
+    padded = None if units else torch.cat([x, x.new_zeros((1, x.shape[1]))])
+    for start in range(0, rows, step):
+        stop = min(start + step, rows)
+        if units:
+            columns = x.new_empty((stop - start, k, x.shape[1]))
+            src, dst = x.view(torch.int32).view(x.shape[0], units, 4), columns.view(torch.int32).view(-1, k, units, 4)
+            with _warp.stream_scope(x):
+                _warp.launch(K.gather_columns, (stop - start, k, units), [_warp.arg(src, 1), index, start],
+                             [_warp.arg(dst, 1)], x)
+        else:
+            taps = index[:, start:stop].T.reshape(-1).long()
+            columns = padded.index_select(0, torch.where(taps < 0, x.shape[0], taps))
+        yield start, stop, columns.view(stop - start, -1)
 
 
 def _conv_through(x: Tensor, weight: Tensor, index: Tensor) -> Tensor:
     """out[j] = [x[index[0, j]], ..., x[index[K-1, j]]] @ weight: one gather and one GEMM per block of
     output rows (weight [K * C, Cout]); -1 reads zeros. Fixed block and GEMM shapes: deterministic."""
-    padded = _padded(x)
-    out = [_columns(padded, index, i, j) @ weight for i, j in _blocks(x, index)]
-    return torch.cat(out) if out else x.new_zeros((0, weight.shape[1]))
+    out = x.new_empty((index.shape[1], weight.shape[1]))
+    for start, stop, columns in _column_blocks(x, index):
+        torch.mm(columns, weight, out=out[start:stop])
+    return out
 
 
 def _gather_conv(x: Tensor, weight: Tensor, index: Tensor) -> Tensor:
@@ -357,10 +378,9 @@ def _sparse_conv_backward(ctx, grad_out):
 def _weight_grad_op(features: Tensor, grad_out: Tensor, kmap: Tensor) -> Tensor:
     """d weight [Cout, K, Cin] of sparse_conv = grad_out^T @ columns, summed over the row blocks in order."""
     k, cin, cout = kmap.shape[0], features.shape[1], grad_out.shape[1]
-    padded = _padded(features)
     grad_weight = features.new_zeros((cout, k * cin))
-    for i, j in _blocks(features, kmap):
-        grad_weight = grad_weight + grad_out[i:j].T @ _columns(padded, kmap, i, j)
+    for start, stop, columns in _column_blocks(features, kmap):
+        grad_weight = grad_weight + grad_out[start:stop].T @ columns
     return grad_weight.view(cout, k, cin)
 
 
@@ -392,8 +412,8 @@ def _gather_rows(x: Tensor, index: Tensor) -> Tensor:
     """x[index] for x [M, C] and int64 index [P]: the Warp kernel ``gather_rows`` (16 bytes per thread, any dtype)
     when a row is a whole number of 16-byte units, else ``index_select`` (torch's, at ~1/5 of the H200's bandwidth
     for these rows)."""
-    units, rest = divmod(x.shape[1] * x.element_size(), 16)
-    if rest or units == 0 or x.shape[0] == 0:
+    units = _units(x)
+    if not units:
         return x.index_select(0, index)
     out = x.new_empty((index.shape[0], x.shape[1]))
     src, dst = x.view(torch.int32).view(x.shape[0], units, 4), out.view(torch.int32).view(-1, units, 4)

@@ -248,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ops", nargs="+", default=["warp"], choices=["warp", "reference"],
                    help="warp (ours) and/or reference (the same model on the pure-torch reference ops)")
     p.add_argument("--sweeps", type=int, default=10, help="the bundled cloud replicated into this many sweeps")
+    p.add_argument("--graphs", nargs="+", default=["off"], choices=["off", "on"],
+                   help="on: replay the fixed-shape stages as CUDA graphs (model.cuda_graphs; CUDA only)")
     p.add_argument("--iters", type=int, default=0, help="timed calls (default 20 on CUDA, 2 on CPU)")
     p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     p.set_defaults(func=_bench_model)

@@ -1,7 +1,7 @@
 """End-to-end detector latency, per stage, with peak memory: ``attbev bench model``.
 
     attbev bench model [--device cuda] [--preset attbev] [--amp none bf16] [--ops warp reference]
-                       [--sweeps 10] [--iters 20]
+                       [--sweeps 10] [--graphs off on] [--iters 20]
 
 Input: the bundled real frame (6 cameras, B = 1) with its cloud replicated into ``--sweeps`` sweeps
 (10 sweeps = 346,880 points, :func:`attbev_warp.testing.sweeps_cloud`), random weights (timing does not
@@ -12,7 +12,8 @@ first call and reused, as for a fixed rig. ``--ops reference`` runs the same mod
 reference ops (:func:`attbev_warp.ops.reference_ops`: torch.unique voxelization, the materialised lift
 + index_add, torch kernel maps). Peak memory = ``torch.cuda.max_memory_allocated`` over one call
 (weights included). The stage split comes from a separate pass with :class:`StageTimer`, which
-synchronises around every stage.
+synchronises around every stage. ``--graphs on`` sets ``model.cuda_graphs`` (the fixed-shape stages
+replayed as CUDA graphs, captured during the warm-up).
 """
 
 from __future__ import annotations
@@ -66,6 +67,9 @@ def run(model, batch: dict, device: torch.device, amp: str, reference: bool, ite
 
 def main(args) -> int:
     device = torch.device(args.device)
+    if "on" in args.graphs and device.type != "cuda":
+        print("--graphs on needs --device cuda (CUDA graphs)")
+        return 2
     torch.manual_seed(0)
     model = build_model(args.preset).eval().to(device)
     batch = host_batch(model.cfg.image_size, args.sweeps, pin=device.type == "cuda")
@@ -76,13 +80,16 @@ def main(args) -> int:
     rows, measured = [], device.type == "cuda"  # peak memory: CUDA only (nan on CPU)
     for which in args.ops:
         for amp in args.amp:
-            r = run(model, batch, device, amp, which == "reference", iters)
-            rows.append({"ops": which, "amp": amp, **r})
-            memory = f"{r['peak_mb']:.0f} MB" if measured else "not measured on CPU"
-            print(f"\n[{which} ops, amp {amp}] {r['ms']:.1f} ms, peak memory {memory}")
-            print(f"Overall fps: {1000 / r['ms']:.2f} img / s, times per image: {r['ms']:.1f} ms / img")
+            for graphs in args.graphs:
+                model.cuda_graphs = graphs == "on"
+                r = run(model, batch, device, amp, which == "reference", iters)
+                label = f"{which} ops, amp {amp}" + (", CUDA graphs" if model.cuda_graphs else "")
+                rows.append({"ops": which, "amp": amp, "graphs": graphs, "label": label, **r})
+                memory = f"{r['peak_mb']:.0f} MB" if measured else "not measured on CPU"
+                print(f"\n[{label}] {r['ms']:.1f} ms, peak memory {memory}")
+                print(f"Overall fps: {1000 / r['ms']:.2f} img / s, times per image: {r['ms']:.1f} ms / img")
     names = list(rows[0]["stages_ms"])
-    head = " | ".join(f"{r['ops']} {r['amp']}" for r in rows)
+    head = " | ".join(r["label"] for r in rows)
     print(f"\n| stage (ms, StageTimer) | {head} |\n| --- |" + " ---: |" * len(rows))
     for name in names + ["sum of stages", "latency"] + (["peak memory MB"] if measured else []):
         if name == "sum of stages":

@@ -205,3 +205,22 @@ def test_detector_on_reference_ops_matches_warp_ops(preset, device, monkeypatch)
     assert not ops.reference_enabled()
     torch.testing.assert_close(got, want, rtol=1e-3, atol=1e-3)
     torch.testing.assert_close(got_heat, want_heat, rtol=1e-3, atol=1e-3)
+
+
+@requires_cuda
+@pytest.mark.parametrize("amp", [None, torch.float16])
+def test_cuda_graphs_replay_the_eager_model(amp):
+    """With cuda_graphs on, the fixed-shape stages replay graphs captured on the first call: the same outputs as
+    eager, for a second frame with other images too (inputs are copied in, outputs copied out)."""
+    torch.manual_seed(0)
+    model = build_model("attbev-tiny").eval().cuda()
+    batch = sample.sample_batch(model.cfg.image_size, device="cuda")
+    other = dict(batch, images=batch["images"].flip(-1))
+    with torch.no_grad(), torch.autocast("cuda", dtype=amp or torch.float32, enabled=amp is not None):
+        want = [model(b)["dense_heatmap"] for b in (batch, other)]
+        model.cuda_graphs = True
+        got = [model(b)["dense_heatmap"] for b in (batch, other, batch)]
+    assert len(model._graphs) == 4  # image, fuser, decoder, head: captured once each
+    assert not torch.equal(want[0], want[1])
+    for g, w in zip(got, want + want[:1]):
+        torch.testing.assert_close(g, w, rtol=1e-3, atol=1e-3)

@@ -13,6 +13,10 @@ in the LiDAR frame (x, y, z_bottom, dx, dy, dz, yaw, vx, vy), BEVFusion's class 
 holds ``points`` (B clouds [N, 5]), ``images`` [B, 6, 3, H, W] (normalised) and the
 calibration ``lidar2image``, ``camera_intrinsics``, ``camera2lidar``, ``img_aug_matrix`` [B, 6, 4, 4],
 ``lidar_aug_matrix`` [B, 4, 4].
+
+``model.cuda_graphs = True`` replays the fixed-shape stages (image backbone + neck, fuser, BEV
+decoder, head) as CUDA graphs at CUDA inference (see :mod:`attbev_warp.nn.graphs`): the first call
+per input shape and autocast dtype captures them, later calls replay. Off by default.
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ from attbev_warp.nn import (
     SwinTransformer,
     TransFusionHead,
 )
+from attbev_warp.nn.graphs import CUDAGraphs
 from attbev_warp.nn.sparse import BEVFusionSparseEncoder
 
 
@@ -178,13 +183,22 @@ class BEVFusion(nn.Module):
             sum(cfg.neck_channels), cfg.head_hidden, num_proposals=cfg.num_proposals,
             voxel_size=cfg.voxel_size[:2], pc_range=pcr[:2],
         )
+        self.cuda_graphs = False
+        self._graphs = CUDAGraphs()
+
+    def _fixed(self, name: str, fn, *inputs: Tensor):
+        """fn(*inputs) for a fixed-shape stage: replayed from a CUDA graph when ``cuda_graphs`` is on at CUDA
+        inference, else eager."""
+        if self.cuda_graphs and not self.training and not torch.is_grad_enabled() and inputs[0].is_cuda:
+            return self._graphs(name, fn, *inputs, key=(next(self.parameters()).data_ptr(),))
+        return fn(*inputs)
 
     def extract_feat(self, batch: dict, timer: StageTimer | None = None) -> Tensor:
         stage = timer or _untimed
         images = batch["images"]
         b, n = images.shape[:2]
         with stage("image backbone + neck"):
-            cam = self.img_neck(self.img_backbone(images.flatten(0, 1)))[0]
+            cam = self._fixed("image", lambda x: self.img_neck(self.img_backbone(x))[0], images.flatten(0, 1))
             cam = cam.view(b, n, *cam.shape[1:])
         with stage("view transform"):
             cam_bev = self.view_transform(
@@ -196,14 +210,14 @@ class BEVFusion(nn.Module):
         with stage("sparse encoder"):
             lidar_bev = self.pts_middle_encoder(feats, coords, len(batch["points"]))
         with stage("fuser"):
-            fused = self.fusion_layer([cam_bev, lidar_bev])
+            fused = self._fixed("fuser", lambda c, lidar: self.fusion_layer([c, lidar]), cam_bev, lidar_bev)
         with stage("BEV decoder (SECOND + FPN)"):
-            return self.pts_neck(self.pts_backbone(fused))
+            return self._fixed("decoder", lambda x: self.pts_neck(self.pts_backbone(x)), fused)
 
     def forward(self, batch: dict, timer: StageTimer | None = None) -> dict[str, Tensor]:
         feats = self.extract_feat(batch, timer)
         with (timer or _untimed)("head"):
-            return self.bbox_head(feats)
+            return self._fixed("head", self.bbox_head, feats)
 
     @torch.no_grad()
     def predict(self, batch: dict, timer: StageTimer | None = None) -> list[Detections]:

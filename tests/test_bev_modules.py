@@ -2,10 +2,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from torch.nn import functional as F
 
 from attbev_warp import ops
 from attbev_warp.nn import SECOND, SECONDFPN, ConvFuser, DepthLSSTransform, GeneralizedLSSFPN, SwinTransformer
 from attbev_warp.nn import TransFusionHead
+from attbev_warp.nn.head import TransformerDecoderLayer
 from attbev_warp.nn.swin import ShiftWindowMSA
 from attbev_warp.testing import real_frame_points, real_rig
 
@@ -173,3 +175,35 @@ def test_decode_boxes():
     assert (x, y, z) == pytest.approx((0.0, 0.0, 0.0), abs=1e-5) and (dx, dy, dz) == pytest.approx((4, 2, 2))
     assert yaw == pytest.approx(torch.pi / 2) and (vx, vy) == (0.5, 0.0)
     assert det.scores[0] == pytest.approx(torch.sigmoid(torch.tensor(10.0)).item() * 0.5) and det.labels[0] == 0
+
+
+def test_decoder_layer_is_the_spec_formula():
+    """Spec §6.6 written out with explicit softmax attention (2 heads, random projections): self-attention takes
+    q + qpe as query, key and value; cross-attention's value is key + kpe; post-norm residuals; the FFN."""
+    torch.manual_seed(0)
+    c, heads = 8, 2
+    layer = TransformerDecoderLayer(c, heads=heads, hidden=16, dropout=0.1).eval()
+    query, key = torch.randn(2, 3, c), torch.randn(2, 5, c)
+    query_pos, key_pos = torch.rand(2, 3, 2) * 10, torch.rand(2, 5, 2) * 10
+
+    def mha(attn, q, k, v):
+        wq, wk, wv = attn.in_proj_weight.chunk(3)
+        bq, bk, bv = attn.in_proj_bias.chunk(3)
+        split = lambda t: t.view(t.shape[0], t.shape[1], heads, c // heads).transpose(1, 2)  # noqa: E731
+        q, k, v = split(q @ wq.T + bq), split(k @ wk.T + bk), split(v @ wv.T + bv)
+        weights = torch.softmax(q @ k.transpose(-1, -2) * (c // heads) ** -0.5, -1)
+        out = (weights @ v).transpose(1, 2).reshape(q.shape[0], -1, c)
+        return out @ attn.out_proj.weight.T + attn.out_proj.bias
+
+    with torch.no_grad():
+        got = layer(query, key, query_pos, key_pos)
+        qpe, kpe = layer.self_posembed(query_pos), layer.cross_posembed(key_pos)
+        assert qpe.abs().mean() > 1e-2 and kpe.abs().mean() > 1e-2  # the positions take part
+        norm = [lambda t, n=n: F.layer_norm(t, (c,), n.weight, n.bias, n.eps) for n in layer.norms]
+        q = query + qpe
+        q1 = norm[0](query + mha(layer.self_attn.attn, q, q, q))
+        k = key + kpe
+        q2 = norm[1](q1 + mha(layer.cross_attn.attn, q1 + qpe, k, k))
+        up, down = layer.ffn.layers[0][0], layer.ffn.layers[1]
+        want = norm[2](q2 + down(torch.relu(up(q2))))
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)

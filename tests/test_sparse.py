@@ -1,3 +1,5 @@
+import sys
+
 import pytest
 import torch
 from torch.nn import functional as F
@@ -266,3 +268,87 @@ def test_unkeyed_submanifold_layers_share_one_map(monkeypatch):
     SubMConv3d(3, 3, 3).double()(SparseTensor(x.features, x.indices.clone(), x.spatial_shape, x.batch_size,
                                               x.indice_dict))
     assert len(built) == 3  # equal values in another tensor: not assumed to be the same sites
+
+
+@pytest.fixture
+def threads():
+    """torch.set_num_threads for one test, restored after it."""
+    before = torch.get_num_threads()
+    yield torch.set_num_threads
+    torch.set_num_threads(before)
+
+
+def _sorted_by_site(t) -> tuple[torch.Tensor, torch.Tensor]:
+    """(indices, features) of a SparseTensor or spconv SparseConvTensor with rows ordered by (b, x, y, z)."""
+    i = t.indices.long()
+    order = torch.sort(((i[:, 0] * 1000 + i[:, 1]) * 1000 + i[:, 2]) * 1000 + i[:, 3]).indices
+    return t.indices[order], t.features[order]
+
+
+@pytest.mark.parametrize("subm, cin, cout, kernel, stride, padding", [
+    (True, 3, 5, (3, 1, 3), 1, 0), (True, 8, 8, 3, 1, 1),
+    (False, 4, 6, 3, (2, 1, 2), (1, 0, 1)), (False, 8, 8, (1, 1, 3), (1, 1, 2), 0),
+])
+def test_layers_match_spconv(subm, cin, cout, kernel, stride, padding, threads):
+    """Against spconv 2.3.8 on CPU (skipped without it: pip install spconv==2.3.8) with the same weights, batch 2,
+    asymmetric axes: the same output sites and features, and backend='spconv' gives spconv's result."""
+    spconv = pytest.importorskip("spconv.pytorch")
+    threads(1)  # for the direct spconv calls: its CPU convolution races with more (backend='spconv' does this itself)
+    x = random_sparse("cpu", b=2, shape=(9, 7, 6), c=cin, density=0.3, seed=3, dtype=torch.float32)
+    if subm:
+        ours, theirs = SubMConv3d(cin, cout, kernel, padding=padding), spconv.SubMConv3d(cin, cout, kernel, bias=False)
+        via = SubMConv3d(cin, cout, kernel, padding=padding, backend="spconv")
+    else:
+        ours = SparseConv3d(cin, cout, kernel, stride, padding)
+        theirs = spconv.SparseConv3d(cin, cout, kernel, stride=stride, padding=padding, bias=False)
+        via = SparseConv3d(cin, cout, kernel, stride, padding, backend="spconv")
+    via.load_state_dict(ours.state_dict())
+    with torch.no_grad():
+        theirs.weight.copy_(ours.weight)  # spconv 2's [Cout, kx, ky, kz, Cin], as ours
+        got = ours(x)
+        # contiguous: spconv misreads the column-major indices torch.nonzero returns (and raises nothing)
+        want = theirs(spconv.SparseConvTensor(x.features, x.indices.contiguous(), x.spatial_shape, x.batch_size))
+        routed = via(x)
+    assert got.spatial_shape == list(want.spatial_shape) == routed.spatial_shape
+    (gi, gf), (wi, wf), (ri, rf) = _sorted_by_site(got), _sorted_by_site(want), _sorted_by_site(routed)
+    assert gi.shape[0] > 20 and torch.equal(gi, wi) and torch.equal(ri, wi)
+    torch.testing.assert_close(gf, wf, rtol=1e-5, atol=1e-5)
+    assert torch.equal(rf, wf)
+
+
+def test_encoder_on_the_spconv_backend(threads):
+    """The same encoder and weights on spconv: the same BEV, call after call at 2+ threads (the backend's guard);
+    bad backends are named. (spconv 2.3.8's CPU build has no backward: it asks for a CUDA stream.)"""
+    pytest.importorskip("spconv.pytorch")
+    kw = dict(in_channels=4, sparse_shape=(16, 16, 41), base_channels=4, output_channels=6,
+              encoder_channels=((4, 4, 8), (8, 8, 8), (8, 8, 8), (8, 8)))
+    ours, via = BEVFusionSparseEncoder(**kw).eval(), BEVFusionSparseEncoder(**kw, backend="spconv").eval()
+    via.load_state_dict(ours.state_dict())
+    x = random_sparse("cpu", b=2, shape=(16, 16, 41), c=4, density=0.02, seed=3, dtype=torch.float32)
+    threads(max(2, torch.get_num_threads()))  # where spconv races unless the backend guards it
+    with torch.no_grad():
+        want = ours(x.features, x.indices, 2)
+        for _ in range(5):  # ~100 spconv convolutions: unguarded, about one in 75 is wrong
+            torch.testing.assert_close(via(x.features, x.indices, 2), want, rtol=1e-5, atol=1e-7)
+    assert "backend='spconv'" in repr(via.conv_input[0])
+    with pytest.raises(ValueError, match="backend must be one of"):
+        SubMConv3d(4, 4, 3, backend="torchsparse")
+
+
+def test_spconv_backend_shares_maps_per_key():
+    spconv = pytest.importorskip("spconv.pytorch")
+    x = random_sparse("cpu", b=2, shape=(9, 7, 6), c=4, density=0.3, seed=3, dtype=torch.float32)
+    first = SubMConv3d(4, 4, 3, indice_key="k", backend="spconv")
+    second = SubMConv3d(4, 4, 3, indice_key="k", backend="spconv")
+    with torch.no_grad():
+        y = first(x)
+        assert isinstance(y.indice_dict.get("k"), spconv.core.IndiceData)
+        maps = y.indice_dict["k"]
+        assert second(y).indice_dict["k"] is maps  # reused, not rebuilt
+
+
+def test_spconv_backend_without_spconv(monkeypatch):
+    monkeypatch.setitem(sys.modules, "spconv.pytorch", None)  # import spconv.pytorch now raises ImportError
+    with pytest.raises(ImportError, match="backend='spconv' needs spconv"):
+        SparseConv3d(4, 4, 3, 2, 1, backend="spconv")
+    assert SparseConv3d(4, 4, 3, 2, 1).backend == "attbev"

@@ -5,16 +5,52 @@ Warp kernel for narrow layers and one GEMM over the gathered K inputs of each ou
 others, per-offset GEMMs over the active pairs on CPU); kernel maps and pairs are built once per
 ``indice_key``. Every algorithm sums in a fixed order with no racing
 additions, so outputs and gradients are bit-identical run to run.
+
+``backend="spconv"`` (the layers and the encoder) runs the same modules and weights on spconv 2.x
+(``pip install spconv``, or a CUDA build such as ``spconv-cu120``) for comparison or for users who
+already depend on it: each convolution hands its SparseTensor to the spconv layer of the same
+configuration with this module's weight; spconv's maps travel in the tensor's ``indice_dict`` under
+its string keys (layers sharing an ``indice_key`` reuse them, as in spconv). BatchNorm, ReLU and ``dense()`` stay ours. The default, ``"attbev"``, needs no spconv.
+On CPU spconv's layers run on one torch thread: with more, spconv 2.3.8's CPU convolution sometimes
+returns wrong values (a race; cf. traveller59/spconv#679). Its CPU build has no backward (it asks for a
+CUDA stream): training through ``backend="spconv"`` needs a CUDA build.
 """
 
 from __future__ import annotations
 
+import contextlib
 from typing import Sequence
 
 import torch
 from torch import Tensor, nn
 
 from attbev_warp.ops import sparse as sparse_ops
+
+BACKENDS = ("attbev", "spconv")
+
+
+@contextlib.contextmanager
+def _one_cpu_thread(device: torch.device):
+    """torch's intra-op threads set to 1 for the block on CPU: spconv 2.3.8's CPU convolution races with more
+    (2 threads: 4 of 300 identical SubM calls returned other values, off by ~0.4; 1 thread: 0 of 300)."""
+    threads = torch.get_num_threads()
+    if device.type != "cpu" or threads == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _spconv():
+    """spconv.pytorch, imported on first use (an optional dependency)."""
+    try:
+        import spconv.pytorch as spconv
+    except ImportError as e:
+        raise ImportError("backend='spconv' needs spconv 2.x: pip install spconv (CPU) or spconv-cu120 (CUDA 12)") from e
+    return spconv
 
 
 class SparseTensor:
@@ -66,11 +102,17 @@ class _SparseConv(nn.Module):
     subm = False
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size, stride=1, padding=0, bias: bool = False,
-                 indice_key: str | None = None, algorithm: str = "auto"):
+                 indice_key: str | None = None, algorithm: str = "auto", backend: str = "attbev"):
         super().__init__()
         self.in_channels, self.out_channels = in_channels, out_channels
         sparse_ops.resolve_algorithm(algorithm, "cpu", in_channels, out_channels)  # validates the name
         self.algorithm = algorithm
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.backend = backend
+        if backend == "spconv":
+            _spconv()  # fail here, not at the first forward, when it is missing
+        self._spconv_layer: list = []  # backend="spconv": its layer, outside the module tree (no keys of its own)
         self.kernel_size = sparse_ops._triple("kernel_size", kernel_size, 1)
         self.stride = [1, 1, 1] if self.subm else sparse_ops._triple("stride", stride, 1)
         # A submanifold kernel is centred on its site whatever padding says, as in spconv.
@@ -107,9 +149,30 @@ class _SparseConv(nn.Module):
             entry[3] = sparse_ops.kernel_pairs(entry[2], x.indices.shape[0] if torch.is_grad_enabled() else None)
         return entry
 
+    def _spconv_forward(self, x: SparseTensor) -> SparseTensor:
+        spconv = _spconv()
+        if not self._spconv_layer:
+            make = spconv.SubMConv3d if self.subm else spconv.SparseConv3d
+            layer = make(self.in_channels, self.out_channels, self.kernel_size, stride=self.stride, padding=self.padding,
+                         bias=self.bias is not None, indice_key=self.indice_key)
+            self._spconv_layer.append(layer)
+        layer = self._spconv_layer[0]
+        layer.weight = self.weight  # spconv 2's [Cout, kx, ky, kz, Cin]: this module's parameter as it is
+        layer.bias = self.bias
+        # spconv reads the raw buffers: strided indices (torch.nonzero returns them column-major) give wrong
+        # outputs without an error, so both go in contiguous.
+        t = spconv.SparseConvTensor(x.features.contiguous(), x.indices.contiguous(), x.spatial_shape, x.batch_size,
+                                    indice_dict=x.indice_dict)
+        with _one_cpu_thread(x.features.device):
+            out = layer(t)
+        # spconv returns a copy of the dict with its map added: pass that on, so the next layer of the key reuses it
+        return SparseTensor(out.features, out.indices, out.spatial_shape, x.batch_size, out.indice_dict, check=False)
+
     def forward(self, x: SparseTensor) -> SparseTensor:
         if x.features.shape[1] != self.in_channels:
             raise ValueError(f"{type(self).__name__}: features must have {self.in_channels} channels, got {x.features.shape[1]}")
+        if self.backend == "spconv":
+            return self._spconv_forward(x)
         algorithm = sparse_ops.resolve_algorithm(self.algorithm, x.features.device.type, self.in_channels,
                                                  self.out_channels)
         out_coords, out_shape, kmap, pairs = self._sites(x, algorithm)
@@ -121,7 +184,8 @@ class _SparseConv(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, stride={self.stride}, "
-                f"padding={self.padding}, indice_key={self.indice_key!r}, algorithm={self.algorithm!r}")
+                f"padding={self.padding}, indice_key={self.indice_key!r}, algorithm={self.algorithm!r}"
+                + (f", backend={self.backend!r}" if self.backend != "attbev" else ""))
 
 
 class SubMConv3d(_SparseConv):
@@ -133,8 +197,8 @@ class SubMConv3d(_SparseConv):
     subm = True
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size, padding=0, bias: bool = False,
-                 indice_key: str | None = None, algorithm: str = "auto"):
-        super().__init__(in_channels, out_channels, kernel_size, 1, padding, bias, indice_key, algorithm)
+                 indice_key: str | None = None, algorithm: str = "auto", backend: str = "attbev"):
+        super().__init__(in_channels, out_channels, kernel_size, 1, padding, bias, indice_key, algorithm, backend)
 
 
 class SparseConv3d(_SparseConv):
@@ -170,11 +234,13 @@ def _conv_bn_relu(conv: _SparseConv) -> SparseSequential:
 class SparseBasicBlock(nn.Module):
     """conv1 (SubM 3x3x3) -> bn1 -> ReLU -> conv2 -> bn2 -> + identity -> ReLU (mmdet3d's SparseBasicBlock)."""
 
-    def __init__(self, channels: int, indice_key: str | None = None, algorithm: str = "auto"):
+    def __init__(self, channels: int, indice_key: str | None = None, algorithm: str = "auto", backend: str = "attbev"):
         super().__init__()
-        self.conv1 = SubMConv3d(channels, channels, 3, padding=1, indice_key=indice_key, algorithm=algorithm)
+        self.conv1 = SubMConv3d(channels, channels, 3, padding=1, indice_key=indice_key, algorithm=algorithm,
+                                backend=backend)
         self.bn1 = SparseBatchNorm1d(channels)
-        self.conv2 = SubMConv3d(channels, channels, 3, padding=1, indice_key=indice_key, algorithm=algorithm)
+        self.conv2 = SubMConv3d(channels, channels, 3, padding=1, indice_key=indice_key, algorithm=algorithm,
+                                backend=backend)
         self.bn2 = SparseBatchNorm1d(channels)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
@@ -188,7 +254,7 @@ class BEVFusionSparseEncoder(nn.Module):
 
     ``forward(voxel_features [M, C], coords int32 [M, 4] (b, x, y, z), batch_size) -> [B, out*2, X/8, Y/8]``
     (nuScenes: [B, 256, 180, 180], rows x, columns y, channel c * 2 + z). ``algorithm`` is every convolution's
-    ``sparse_conv`` algorithm (default "auto").
+    ``sparse_conv`` algorithm (default "auto"), ``backend`` their backend ("attbev" or "spconv", see the module doc).
     """
 
     def __init__(
@@ -200,11 +266,12 @@ class BEVFusionSparseEncoder(nn.Module):
         encoder_channels=((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128)),
         encoder_paddings=((0, 0, 1), (0, 0, 1), (0, 0, (1, 1, 0)), (0, 0)),
         algorithm: str = "auto",
+        backend: str = "attbev",
     ):
         super().__init__()
         self.sparse_shape = [int(s) for s in sparse_shape]
-        self.conv_input = _conv_bn_relu(SubMConv3d(in_channels, base_channels, 3, padding=1, indice_key="subm1",
-                                                    algorithm=algorithm))
+        conv = dict(algorithm=algorithm, backend=backend)
+        self.conv_input = _conv_bn_relu(SubMConv3d(in_channels, base_channels, 3, padding=1, indice_key="subm1", **conv))
         self.encoder_layers = SparseSequential()
         cin = base_channels
         for i, (channels, paddings) in enumerate(zip(encoder_channels, encoder_paddings)):
@@ -212,14 +279,13 @@ class BEVFusionSparseEncoder(nn.Module):
             for j, (cout, pad) in enumerate(zip(channels, paddings)):
                 if i != len(encoder_channels) - 1 and j == len(channels) - 1:
                     stage.add_module(str(j), _conv_bn_relu(SparseConv3d(cin, cout, 3, stride=2, padding=pad,
-                                                                       indice_key=f"spconv{i + 1}", algorithm=algorithm)))
+                                                                       indice_key=f"spconv{i + 1}", **conv)))
                 else:
-                    stage.add_module(str(j), SparseBasicBlock(cout, algorithm=algorithm))
+                    stage.add_module(str(j), SparseBasicBlock(cout, **conv))
                 cin = cout
             self.encoder_layers.add_module(f"encoder_layer{i + 1}", stage)
         self.conv_out = _conv_bn_relu(
-            SparseConv3d(cin, output_channels, (1, 1, 3), stride=(1, 1, 2), padding=0, indice_key="spconv_down2",
-                         algorithm=algorithm)
+            SparseConv3d(cin, output_channels, (1, 1, 3), stride=(1, 1, 2), padding=0, indice_key="spconv_down2", **conv)
         )
 
     def forward(self, voxel_features: Tensor, coords: Tensor, batch_size: int) -> Tensor:

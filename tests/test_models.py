@@ -224,3 +224,5 @@ def test_cuda_graphs_replay_the_eager_model(amp):
     assert not torch.equal(want[0], want[1])
     for g, w in zip(got, want + want[:1]):
         torch.testing.assert_close(g, w, rtol=1e-3, atol=1e-3)
+    model.cuda_graphs = False  # frees them
+    assert len(model._graphs) == 0

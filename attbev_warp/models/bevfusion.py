@@ -183,8 +183,20 @@ class BEVFusion(nn.Module):
             sum(cfg.neck_channels), cfg.head_hidden, num_proposals=cfg.num_proposals,
             voxel_size=cfg.voxel_size[:2], pc_range=pcr[:2],
         )
-        self.cuda_graphs = False
         self._graphs = CUDAGraphs()
+        self.cuda_graphs = False
+
+    @property
+    def cuda_graphs(self) -> bool:
+        """Replay the fixed-shape stages as CUDA graphs at CUDA inference (see the module doc). Setting it to False
+        also frees the graphs captured so far (each input signature and autocast dtype holds its own memory)."""
+        return self._cuda_graphs
+
+    @cuda_graphs.setter
+    def cuda_graphs(self, on: bool) -> None:
+        self._cuda_graphs = bool(on)
+        if not on:
+            self._graphs.clear()
 
     def _fixed(self, name: str, fn, *inputs: Tensor):
         """fn(*inputs) for a fixed-shape stage: replayed from a CUDA graph when ``cuda_graphs`` is on at CUDA

@@ -22,7 +22,7 @@ from typing import Any
 
 import warp as wp
 
-from .common import takes_max
+from .common import DATA_ACCUMULATOR_TYPES, takes_max
 
 # Backward kernels are written out; Warp's adjoint would misplace a max's gradient.
 wp.set_module_options({"enable_backward": False})
@@ -409,7 +409,6 @@ def sum_groups(
 
 
 # Typed instances, created before any launch (one module build): data dtype T, accumulator dtype A.
-DTYPES = ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32), (wp.float64, wp.float64))
 A1, A2, A3 = (lambda t: wp.array[t]), (lambda t: wp.array2d[t]), (lambda t: wp.array3d[t])
 
 
@@ -417,7 +416,7 @@ def _typed(kernel, data=(), acc=()):
     """{T: overload} with the named (argument, array kind) pairs of dtype T (data) or A (accumulators)."""
     return {
         t: wp.overload(kernel, {**{n: kind(t) for n, kind in data}, **{n: kind(a) for n, kind in acc}})
-        for t, a in DTYPES
+        for t, a in DATA_ACCUMULATOR_TYPES
     }
 
 

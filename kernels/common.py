@@ -7,6 +7,11 @@ from typing import Any
 
 import warp as wp
 
+# The dtypes the kernels read and write (T) and what they sum in (A): half types are summed in float32.
+DATA_ACCUMULATOR_TYPES = (
+    (wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32), (wp.float64, wp.float64)
+)
+
 
 @wp.func
 def takes_max(x: Any, best: Any) -> bool:

@@ -17,6 +17,8 @@ from typing import Any
 
 import warp as wp
 
+from .common import DATA_ACCUMULATOR_TYPES
+
 # Backward kernels are written out; Warp's adjoints are never generated.
 wp.set_module_options({"enable_backward": False})
 
@@ -203,12 +205,11 @@ def bev_pool_forward(
     """Sum of depth * feats[pixel, c..c+3] over one chunk of a cell's points, one thread per (chunk, 4 channels).
 
     depth, feats and out of dtype T, summed in partial's dtype A (float32 for half types: they are read
-    as they are, half the bytes of float32). feats is channels-last, as 4-vectors [pixels * C4] (channels
-    padded to C4 * 4), so a thread
-    loads its 4 channels at once and the threads of a chunk read one coalesced row; the ranks
-    and depth of a point are loaded once per 4 channels. Four points are loaded before any is
-    used (a thread stalls at a load's first use). out is a flat [outer, C, out_inner] buffer:
-    out_inner = X * Y for the (B, Z*C, X, Y) BEV, 1 for cell-major.
+    as they are, half the bytes of float32). feats is channels-last, as 4-vectors [pixels * C4]
+    (channels padded to C4 * 4), so a thread loads its 4 channels at once and the threads of a chunk
+    read one coalesced row; the ranks and depth of a point are loaded once per 4 channels. Four points
+    are loaded before any is used (a thread stalls at a load's first use). out is a flat
+    [outer, C, out_inner] buffer: out_inner = X * Y for the (B, Z*C, X, Y) BEV, 1 for cell-major.
     """
     j, g = wp.tid()
     c4 = (channels + 3) / 4
@@ -430,15 +431,15 @@ def clear_empty_pixels(
 # Typed instances of the generic kernels, created before any launch (one module build). The forward reads
 # half types as they are (data dtype T, float32 accumulator A); the backward runs in float32 or float64.
 FLOAT_TYPES = (wp.float32, wp.float64)
-POOL_TYPES = ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32), (wp.float64, wp.float64))
 VEC4 = {wp.float32: wp.vec4f, wp.float64: wp.vec4d}
 BEV_POOL_FORWARD = {
     t: wp.overload(bev_pool_forward, {"depth": wp.array[t], "feats": wp.array[wp.types.vector(4, t)], "out": wp.array[t],
                                       "partial": wp.array2d[a]})
-    for t, a in POOL_TYPES
+    for t, a in DATA_ACCUMULATOR_TYPES
 }
 SUM_CHUNK_PARTIALS = {
-    t: wp.overload(sum_chunk_partials, {"partial": wp.array2d[a], "out": wp.array[t]}) for t, a in POOL_TYPES
+    t: wp.overload(sum_chunk_partials, {"partial": wp.array2d[a], "out": wp.array[t]})
+    for t, a in DATA_ACCUMULATOR_TYPES
 }
 BEV_POOL_BACKWARD_DEPTH = {
     t: wp.overload(

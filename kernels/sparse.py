@@ -18,6 +18,7 @@ from typing import Any
 
 import warp as wp
 
+from .common import DATA_ACCUMULATOR_TYPES
 from .voxel import EMPTY, hash_insert, splitmix64
 
 wp.set_module_options({"enable_backward": False})
@@ -205,10 +206,10 @@ def gather_columns(
 
 
 # Typed instances, created before any launch (one module build): data dtype T, accumulator dtype A.
-_TYPES = ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32), (wp.float64, wp.float64))
 GATHER_CONV = {
-    t: wp.overload(gather_conv, {"x": wp.array2d[t], "weight": wp.array3d[a], "out": wp.array2d[t]}) for t, a in _TYPES
+    t: wp.overload(gather_conv, {"x": wp.array2d[t], "weight": wp.array3d[a], "out": wp.array2d[t]})
+    for t, a in DATA_ACCUMULATOR_TYPES
 }
 SUM_PAIR_ROWS = {
-    t: wp.overload(sum_pair_rows, {"products": wp.array2d[t], "out": wp.array2d[a]}) for t, a in _TYPES
+    t: wp.overload(sum_pair_rows, {"products": wp.array2d[t], "out": wp.array2d[a]}) for t, a in DATA_ACCUMULATOR_TYPES
 }

@@ -288,6 +288,11 @@ def _units(x: Tensor) -> int:
     return units if rest == 0 and x.shape[0] > 0 else 0
 
 
+def _unit_rows(t: Tensor, units: int):
+    """Kernel argument of contiguous t [..., C] as int32 4-vectors [..., units] (the bits of any dtype)."""
+    return _warp.arg(t.view(torch.int32).view(*t.shape[:-1], units, 4), 1)
+
+
 def _column_blocks(x: Tensor, index: Tensor):
     """Yield ``(start, stop, columns)`` for blocks of index's output rows whose gathered columns fit BLOCK_BYTES:
     columns [rows, K * C] with row j = (x[index[0, j]], ..., x[index[K-1, j]]) and zeros where index is -1.
@@ -303,10 +308,9 @@ def _column_blocks(x: Tensor, index: Tensor):
         stop = min(start + step, rows)
         if units:
             columns = x.new_empty((stop - start, k, x.shape[1]))
-            src, dst = x.view(torch.int32).view(x.shape[0], units, 4), columns.view(torch.int32).view(-1, k, units, 4)
             with _warp.stream_scope(x):
-                _warp.launch(K.gather_columns, (stop - start, k, units), [_warp.arg(src, 1), index, start],
-                             [_warp.arg(dst, 1)], x)
+                _warp.launch(K.gather_columns, (stop - start, k, units), [_unit_rows(x, units), index, start],
+                             [_unit_rows(columns, units)], x)
         else:
             taps = index[:, start:stop].T.reshape(-1).long()
             columns = padded.index_select(0, torch.where(taps < 0, x.shape[0], taps))
@@ -416,9 +420,8 @@ def _gather_rows(x: Tensor, index: Tensor) -> Tensor:
     if not units:
         return x.index_select(0, index)
     out = x.new_empty((index.shape[0], x.shape[1]))
-    src, dst = x.view(torch.int32).view(x.shape[0], units, 4), out.view(torch.int32).view(-1, units, 4)
     with _warp.stream_scope(x):
-        _warp.launch(K.gather_rows, (index.shape[0], units), [_warp.arg(src, 1), index], [_warp.arg(dst, 1)], x)
+        _warp.launch(K.gather_rows, (index.shape[0], units), [_unit_rows(x, units), index], [_unit_rows(out, units)], x)
     return out
 
 

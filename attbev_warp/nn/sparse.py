@@ -3,17 +3,18 @@
 Convolution is ``attbev_warp.ops.sparse.sparse_conv`` (its ``algorithm="auto"``: on CUDA a fused
 Warp kernel for narrow layers and one GEMM over the gathered K inputs of each output site for the
 others, per-offset GEMMs over the active pairs on CPU); kernel maps and pairs are built once per
-``indice_key``. Every algorithm sums in a fixed order with no racing
-additions, so outputs and gradients are bit-identical run to run.
+``indice_key``. Every algorithm sums in a fixed order with no racing additions, so outputs and
+gradients are bit-identical run to run.
 
 ``backend="spconv"`` (the layers and the encoder) runs the same modules and weights on spconv 2.x
 (``pip install spconv``, or a CUDA build such as ``spconv-cu120``) for comparison or for users who
 already depend on it: each convolution hands its SparseTensor to the spconv layer of the same
 configuration with this module's weight; spconv's maps travel in the tensor's ``indice_dict`` under
-its string keys (layers sharing an ``indice_key`` reuse them, as in spconv). BatchNorm, ReLU and ``dense()`` stay ours. The default, ``"attbev"``, needs no spconv.
-On CPU spconv's layers run on one torch thread: with more, spconv 2.3.8's CPU convolution sometimes
-returns wrong values (a race; cf. traveller59/spconv#679). Its CPU build has no backward (it asks for a
-CUDA stream): training through ``backend="spconv"`` needs a CUDA build.
+its string keys (layers sharing an ``indice_key`` reuse them, as in spconv). BatchNorm, ReLU and
+``dense()`` stay ours. The default, ``"attbev"``, needs no spconv. On CPU spconv's layers run on one
+torch thread: with more, spconv 2.3.8's CPU convolution sometimes returns wrong values (a race; cf.
+traveller59/spconv#679). Its CPU build has no backward (it asks for a CUDA stream): training through
+``backend="spconv"`` needs a CUDA build.
 """
 
 from __future__ import annotations
@@ -236,11 +237,10 @@ class SparseBasicBlock(nn.Module):
 
     def __init__(self, channels: int, indice_key: str | None = None, algorithm: str = "auto", backend: str = "attbev"):
         super().__init__()
-        self.conv1 = SubMConv3d(channels, channels, 3, padding=1, indice_key=indice_key, algorithm=algorithm,
-                                backend=backend)
+        conv = dict(padding=1, indice_key=indice_key, algorithm=algorithm, backend=backend)
+        self.conv1 = SubMConv3d(channels, channels, 3, **conv)
         self.bn1 = SparseBatchNorm1d(channels)
-        self.conv2 = SubMConv3d(channels, channels, 3, padding=1, indice_key=indice_key, algorithm=algorithm,
-                                backend=backend)
+        self.conv2 = SubMConv3d(channels, channels, 3, **conv)
         self.bn2 = SparseBatchNorm1d(channels)
 
     def forward(self, x: SparseTensor) -> SparseTensor:

@@ -71,10 +71,21 @@ def test_schedule_cuts_runs_into_chunks(device):
     assert full.complete and full.chunk_dest.tolist() == [5, 6, -1, -2, -3, 8, 0, 1, 2, 3, 4, 9]
     assert full.chunk_length.tolist()[6:] == [0] * 6
     assert [t.tolist() for t in full[3:6]] == [t.tolist() for t in s[3:6]] and full.slots == s.slots
+    ordered = camera.schedule(starts, lengths, dests, chunk=3, order=torch.tensor([2, 0, 2, 1], **i32))
+    assert ordered.chunk_start.tolist() == [3, 11, 0, 4, 7, 10]  # by order, stably: runs 1, 3, 0, 2
+    assert ordered.chunk_dest.tolist() == [6, 8, 5, -1, -2, -3]
+    assert [t.tolist() for t in ordered[3:6]] == [t.tolist() for t in s[3:6]]
     empty = camera.schedule(starts[:0], lengths[:0], dests[:0], chunk=3)
     assert empty.chunk_start.numel() == 0 and empty.slots == 0
     with pytest.raises(ValueError, match="chunk must be >= 1"):
         camera.schedule(starts, lengths, dests, chunk=0)
+
+
+def test_ray_order_is_camera_column_depth_bin():
+    shape = (2, 2, 3, 2, 4)  # B, N, D, fH, fW
+    bn, d, _, w = torch.meshgrid(*(torch.arange(k) for k in (4, 3, 2, 4)), indexing="ij")
+    want = ((bn * 4 + w) * 3 + d).reshape(-1)
+    assert torch.equal(camera.ray_order(torch.arange(math.prod(shape)), shape), want)
 
 
 @pytest.mark.parametrize("exact", [False, True])

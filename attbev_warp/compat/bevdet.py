@@ -45,7 +45,9 @@ def bev_pool_v2(
     i32 = lambda t: t.to(torch.int32).contiguous()  # noqa: E731
     ranks_depth, ranks_feat, ranks_bev = i32(ranks_depth), i32(ranks_feat), i32(ranks_bev)
     interval_starts, interval_lengths = i32(interval_starts), i32(interval_lengths)
-    pool = camera.schedule(interval_starts, interval_lengths, ranks_bev[interval_starts.long()], camera.DEFAULT_CHUNK)
+    first = interval_starts.long()
+    pool = camera.schedule(interval_starts, interval_lengths, ranks_bev[first], camera.DEFAULT_CHUNK,
+                           order=camera.ray_order(ranks_depth[first], depth.shape))
     pixels = depth.shape[0] * depth.shape[1] * depth.shape[3] * depth.shape[4]
     groups = camera.pixel_groups(ranks_depth, ranks_feat, ranks_bev, pixels)
     out = camera._pool(depth, feat.permute(0, 1, 4, 2, 3), ranks_depth, ranks_feat, pool, groups, [b, z, y, x], 1)

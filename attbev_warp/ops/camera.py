@@ -193,10 +193,13 @@ class Schedule(NamedTuple):
         return Schedule(*(t.to(device) for t in self[:6]), self.slots, self.complete)
 
 
-def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int, destinations: int | None = None) -> Schedule:
+def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int, destinations: int | None = None,
+             order: Tensor | None = None) -> Schedule:
     """The :class:`Schedule` of runs ``[starts, starts + lengths)`` with distinct destinations ``dests`` (int [R]
     each). With ``destinations`` (their range [0, destinations)), each destination no run has gets a chunk of
-    length 0 after the others (the schedule is ``complete``: a 41 MB BEV needs no zero fill first).
+    length 0 after the others (the schedule is ``complete``: a 41 MB BEV needs no zero fill first). With ``order``
+    (int [R]), the runs' chunks come in ascending order of it (stable) rather than in the runs' order: what the
+    threads of a block sum then shares inputs in the L1 cache (see :func:`bev_pool_plan`).
 
     Torch ops on the runs' device; one host sync reads the numbers of chunks and of slots.
     """
@@ -219,6 +222,9 @@ def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int, destina
     chunk_start = starts[run] + offset
     chunk_length = torch.clamp(lengths[run] - offset, max=chunk)
     chunk_dest = torch.where(long_run, -1 - slot, dests[run])
+    if order is not None:  # a run's chunks write their own slots: any chunk order gives the same sums
+        by = torch.sort(order[run], stable=True).indices
+        chunk_start, chunk_length, chunk_dest = chunk_start[by], chunk_length[by], chunk_dest[by]
     if destinations is not None:
         written = torch.zeros(destinations, dtype=torch.bool, device=dev)
         written[dests.long()] = True
@@ -252,7 +258,7 @@ class BEVPoolPlan(NamedTuple):
     * pixel_ranks_depth / pixel_ranks_bev int32 [K]: the same points grouped by pixel (in depth
       order within a pixel), what the backward walks; pixel_starts / pixel_lengths int32
       [B*N*fH*fW]: each pixel's run there (length 0: no point of the pixel reaches the grid).
-    * pool: :class:`Schedule` of the cell intervals (the forward's threads).
+    * pool: :class:`Schedule` of the cell intervals (the forward's threads), in :func:`ray_order`.
     * depth_shape (B, N, D, fH, fW) and bev_shape (B, Z, X, Y): plain int tuples (known without a sync).
     """
 
@@ -313,10 +319,23 @@ def bev_pool_plan(
     tensors = torch.ops.attbev.bev_pool_plan(geometry.float().contiguous(), lo, size, counts, exact_bevfusion)
     starts, lengths, cells = tensors[3:6]
     b = geometry.shape[0]
-    return BEVPoolPlan(
-        *tensors, schedule(starts, lengths, cells, chunk, b * counts[0] * counts[1] * counts[2]), tuple(geometry.shape[:5]),
-        (b, counts[2], counts[0], counts[1])
-    )
+    depth_shape = tuple(geometry.shape[:5])
+    pool = schedule(starts, lengths, cells, chunk, b * counts[0] * counts[1] * counts[2],
+                    ray_order(tensors[0][starts.long()], depth_shape))
+    return BEVPoolPlan(*tensors, pool, depth_shape, (b, counts[2], counts[0], counts[1]))
+
+
+def ray_order(ranks_depth: Tensor, depth_shape: Sequence[int]) -> Tensor:
+    """A sort key per frustum point (flat index into depth [B, N, D, fH, fW]): (camera, column, depth bin).
+
+    The pools' chunks go in this order of their cell's first point. A cell's points mostly sit on a few pixel
+    columns at one depth bin (with one z cell every row of a column lands near the same spot), and the cell one
+    bin further along those rays reads the same feature rows: in this order a block's threads share the rows in
+    L1. On the real rig, 27% of a 12-chunk block's row reads are distinct rows this way, 88% in cell order.
+    """
+    _, _, d, fh, fw = depth_shape
+    camera_bin, pixel = ranks_depth // (fh * fw), ranks_depth % (fh * fw)
+    return (camera_bin // d * fw + pixel % fw) * d + camera_bin % d
 
 
 def _bev_grid(xbound, ybound, zbound) -> tuple[List[float], List[float], List[int]]:

@@ -255,6 +255,21 @@ def sum_chunk_partials(
 
 
 @wp.func
+def column_major_pixel(w: int, rows: int, columns: int) -> int:
+    """The w-th pixel of [cameras, rows, columns] pixels taken column by column: (camera, column, row) order.
+
+    The backward kernels walk pixels this way: the rows of a column reach mostly the same cells (one z cell), so
+    consecutive pixels share grad_out rows in cache. On the real rig a block of 8 / 32 pixels reads 17% / 7%
+    distinct rows this way, 83% / 81% row by row (bench/RESULTS.md); the CPU backward runs 1.2x faster.
+    """
+    per_camera = rows * columns
+    camera = w / per_camera
+    r = w - camera * per_camera
+    column = r / rows
+    return camera * per_camera + (r - column * rows) * columns + column
+
+
+@wp.func
 def row_dot(a: wp.array[Any], ao: int, b: wp.array[Any], bo: int, c4: int) -> Any:
     """sum of a[ao : ao + c4] * b[bo : bo + c4] (4-vector rows), four vectors of each row in flight per step."""
     acc = a.dtype(0.0)
@@ -282,17 +297,20 @@ def bev_pool_backward_depth(
     pixel_lengths: wp.array[wp.int32],
     channels: int,
     width: int,
+    rows: int,
+    columns: int,
     # outputs
     grad_depth: wp.array[Any],
 ):
     """d depth of each kept point = sum_c grad_out[cell, c] * feats[pixel, c] (each depth entry has one point).
 
-    One thread per (pixel q, s < width): q's points s, s + width, ... (width = the depth bins: one
-    each). The threads of a warp are one pixel's depth bins, so they share one feats row (a
+    One thread per (pixel q, s < width), pixels in column_major_pixel order: q's points s, s + width,
+    ... (width = the depth bins: one each). The threads of a warp are one pixel's depth bins, so they share one feats row (a
     broadcast) and read their cells' grad_out rows. grad_out (cell-major) and feats (channels-last)
     are 4-vector rows [*, C4] with zero padding.
     """
-    q, s = wp.tid()
+    w, s = wp.tid()
+    q = column_major_pixel(w, rows, columns)
     c4 = (channels + 3) / 4
     end = pixel_starts[q] + pixel_lengths[q]
     for t in range(pixel_starts[q] + s, end, width):
@@ -309,18 +327,21 @@ def bev_pool_backward_feats(
     pixel_starts: wp.array[wp.int32],
     pixel_lengths: wp.array[wp.int32],
     channels: int,
+    rows: int,
+    columns: int,
     # outputs
     grad_feats: wp.array[Any],
 ):
     """d feats[q, c..c+3] = sum over pixel q's kept points of grad_out[cell, c..c+3] * depth, one thread per
-    (pixel, 4 channels).
+    (pixel, 4 channels), pixels in column_major_pixel order.
 
     The pixel_* arrays list the kept points grouped by pixel (at most D per pixel), so the
     sum order is fixed: no atomics, bit-identical gradients run to run. grad_out is
     cell-major 4-vector rows [cells, C4] (zero-padded) and grad_feats channels-last [pixels, C]:
     coalesced.
     """
-    q, g = wp.tid()
+    w, g = wp.tid()
+    q = column_major_pixel(w, rows, columns)
     c4 = (channels + 3) / 4
     t = pixel_starts[q]
     end = t + pixel_lengths[q]

@@ -559,11 +559,13 @@ def _bev_pool_backward_op(
         width = depth.shape[2]  # D: a pixel has at most one point per depth bin
         _warp.launch(
             K.BEV_POOL_BACKWARD_DEPTH[wt], (pixel_starts.shape[0], width),
-            [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), *pixel_groups, c, width], [_flat(grad_depth)], depth,
+            [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), *pixel_groups, c, width, *depth.shape[3:]],
+            [_flat(grad_depth)], depth,
         )
         _warp.launch(
             K.BEV_POOL_BACKWARD_FEATS[wt], (pixel_starts.shape[0], -(-c // 4)),
-            [_warp.arg(grad_rows, 1), _flat(depth), pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths, c],
+            [_warp.arg(grad_rows, 1), _flat(depth), pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths, c,
+             *depth.shape[3:]],
             [_flat(grad_feats)], depth,
         )
     return grad_depth, grad_feats

@@ -305,9 +305,9 @@ def bev_pool_backward_depth(
     """d depth of each kept point = sum_c grad_out[cell, c] * feats[pixel, c] (each depth entry has one point).
 
     One thread per (pixel q, s < width), pixels in column_major_pixel order: q's points s, s + width,
-    ... (width = the depth bins: one each). The threads of a warp are one pixel's depth bins, so they share one feats row (a
-    broadcast) and read their cells' grad_out rows. grad_out (cell-major) and feats (channels-last)
-    are 4-vector rows [*, C4] with zero padding.
+    ... (width = the depth bins: one each). The threads of a warp are one pixel's depth bins, so they
+    share one feats row (a broadcast) and read their cells' grad_out rows. grad_out (cell-major) and
+    feats (channels-last) are 4-vector rows [*, C4] with zero padding.
     """
     w, s = wp.tid()
     q = column_major_pixel(w, rows, columns)
@@ -471,9 +471,8 @@ SUM_CHUNK_PARTIALS = {
     for t, a in DATA_ACCUMULATOR_TYPES
 }
 BEV_POOL_BACKWARD_DEPTH = {
-    t: wp.overload(
-        bev_pool_backward_depth, {"grad_out": wp.array[VEC4_TYPES[t]], "feats": wp.array[VEC4_TYPES[t]], "grad_depth": wp.array[t]}
-    )
+    t: wp.overload(bev_pool_backward_depth, {"grad_out": wp.array[VEC4_TYPES[t]], "feats": wp.array[VEC4_TYPES[t]],
+                                             "grad_depth": wp.array[t]})
     for t in FLOAT_TYPES
 }
 BEV_POOL_BACKWARD_FEATS = {

@@ -318,13 +318,13 @@ def test_opcheck(device):
     for complete in (True, False):
         torch.library.opcheck(
             torch.ops.attbev.bev_pool,
-            (depth, feats_cl, *plan[:2], list(plan.pool[:6]), plan.pool.slots, complete, list(plan.pixel_groups),
+            (depth, feats_cl, *plan[:2], *plan.pool[:6], plan.pool.slots, complete, *plan.pixel_groups,
              list(plan.bev_shape), 40 * 40),
         )
     out = camera.bev_pool(depth, feats, plan)
     torch.library.opcheck(
         torch.ops.attbev.bev_pool_backward,
-        (torch.randn_like(out), depth.detach(), feats_cl.detach(), list(plan.pixel_groups), 40 * 40),
+        (torch.randn_like(out), depth.detach(), feats_cl.detach(), *plan.pixel_groups, 40 * 40),
     )
     clouds = [torch.randn(200, 5, device=device) * 10, torch.randn(50, 4, device=device) * 10]
     eye = torch.eye(4, device=device)

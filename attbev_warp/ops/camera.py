@@ -481,11 +481,12 @@ def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor,
     """The bev_pool op in depth/feats' promoted dtype (half types read as they are, summed in float32); checks done by
     the callers."""
     dtype = torch.promote_types(depth.dtype, feats.dtype)
+    # The op takes each tensor as its own argument: lists of tensors cost autograd a pytree walk per call.
+    # The kernels index their 1-D arrays as contiguous (kernels/common.py load_item): no-ops for plans' tensors.
     return torch.ops.attbev.bev_pool(
-        # the kernels index their 1-D arrays as contiguous (kernels/common.py load_item): no-ops for plans' tensors
         depth.to(dtype).contiguous(), _channels_last(feats.to(dtype)), ranks_depth.contiguous(),
-        ranks_feat.contiguous(), [t.contiguous() for t in pool[:6]], pool.slots, pool.complete,
-        [t.contiguous() for t in pixel_groups], bev_shape, out_inner,
+        ranks_feat.contiguous(), *(t.contiguous() for t in pool[:6]), pool.slots, pool.complete,
+        *(t.contiguous() for t in pixel_groups), bev_shape, out_inner,
     )
 
 
@@ -513,15 +514,17 @@ def _vec4_rows(t: Tensor, channels: int) -> Tensor:
 
 @torch.library.custom_op("attbev::bev_pool", mutates_args=())
 def _bev_pool_op(
-    depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: List[Tensor], pool_slots: int,
-    pool_complete: bool, pixel_groups: List[Tensor], bev_shape: List[int], out_inner: int,
+    depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, chunk_start: Tensor, chunk_length: Tensor,
+    chunk_dest: Tensor, run_slot: Tensor, run_slots: Tensor, run_dest: Tensor, pool_slots: int, pool_complete: bool,
+    pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, pixel_starts: Tensor, pixel_lengths: Tensor,
+    bev_shape: List[int], out_inner: int,
 ) -> Tensor:
-    """feats: channels-last storage. out: [B, Z*C, X, Y] buffer; out_inner = X*Y writes that layout, 1 writes
-    cell-major [B, Z, X, Y, C] into it. pixel_groups are the backward's (inputs so autograd saves them)."""
+    """feats: channels-last storage; chunk_* / run_* / pool_*: the Schedule's fields. out: [B, Z*C, X, Y] buffer;
+    out_inner = X*Y writes that layout, 1 writes cell-major [B, Z, X, Y, C] into it. pixel_*: the plan's pixel
+    groups, the backward's (inputs so autograd saves them)."""
     c = feats.shape[2]
     # a complete schedule writes every cell (zeros where no point lands); otherwise those cells keep the fill
     out = (depth.new_empty if pool_complete else depth.new_zeros)(_bev_out_shape(feats, bev_shape))
-    chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest = pool
     partial = depth.new_empty((pool_slots, c), dtype=_checks.accumulator_dtype(depth.dtype))
     rows = _vec4_rows(feats, c)  # held until the launch is queued (a descriptor does not keep its tensor alive)
     wt = _warp.wp_dtype(depth.dtype)
@@ -537,13 +540,15 @@ def _bev_pool_op(
 
 
 @_bev_pool_op.register_fake
-def _(depth, feats, ranks_depth, ranks_feat, pool, pool_slots, pool_complete, pixel_groups, bev_shape, out_inner):
+def _(depth, feats, *args):
+    *_, bev_shape, _out_inner = args
     return depth.new_empty(_bev_out_shape(feats, bev_shape))
 
 
 @torch.library.custom_op("attbev::bev_pool_backward", mutates_args=())
 def _bev_pool_backward_op(
-    grad_out: Tensor, depth: Tensor, feats: Tensor, pixel_groups: List[Tensor], out_inner: int,
+    grad_out: Tensor, depth: Tensor, feats: Tensor, pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor,
+    pixel_starts: Tensor, pixel_lengths: Tensor, out_inner: int,
 ) -> Tuple[Tensor, Tensor]:
     """(grad_depth like depth, grad_feats with feats' channels-last storage)."""
     c = feats.shape[2]
@@ -553,7 +558,7 @@ def _bev_pool_backward_op(
     grad_rows, feat_rows = _vec4_rows(grad_out.contiguous(), c), _vec4_rows(feats, c)  # held until launched
     grad_depth = torch.zeros_like(depth)  # frustum points outside the grid get no gradient
     grad_feats = torch.empty_like(feats)  # same (channels-last) storage as feats; every pixel is written
-    pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths = pixel_groups
+    pixel_groups = pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths
     wt = _warp.wp_dtype(depth.dtype)
     with _warp.stream_scope(depth):
         width = depth.shape[2]  # D: a pixel has at most one point per depth bin
@@ -572,13 +577,13 @@ def _bev_pool_backward_op(
 
 
 @_bev_pool_backward_op.register_fake
-def _(grad_out, depth, feats, pixel_groups, out_inner):
+def _(grad_out, depth, feats, *_):
     return torch.empty_like(depth), torch.empty_like(feats)
 
 
 def _bev_pool_setup(ctx, inputs, output):
-    depth, feats, _ranks_depth, _ranks_feat, _pool, _slots, _complete, pixel_groups, _bev_shape, out_inner = inputs
-    ctx.save_for_backward(depth, feats, *pixel_groups)
+    depth, feats, *_, out_inner = inputs
+    ctx.save_for_backward(depth, feats, *inputs[12:16])  # the pixel groups
     ctx.out_inner = out_inner
 
 
@@ -586,10 +591,8 @@ def _bev_pool_backward(ctx, grad_out):
     depth, feats, *pixel_groups = ctx.saved_tensors
     acc = _checks.accumulator_dtype(depth.dtype)  # the backward kernels run in float32 for half types
     grad_depth, grad_feats = torch.ops.attbev.bev_pool_backward(grad_out.to(acc), depth.to(acc), feats.to(acc),
-                                                                pixel_groups, ctx.out_inner)
-    grad_depth, grad_feats = grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)
-    # The schedule and pixel groups are lists of tensors: their gradients are lists too.
-    return grad_depth, grad_feats, None, None, [None] * 6, None, None, [None] * 4, None, None
+                                                                *pixel_groups, ctx.out_inner)
+    return (grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)) + (None,) * 16  # none for the plan
 
 
 _bev_pool_op.register_autograd(_bev_pool_backward, setup_context=_bev_pool_setup)

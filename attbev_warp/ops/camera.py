@@ -582,8 +582,9 @@ def _(grad_out, depth, feats, *_):
 
 
 def _bev_pool_setup(ctx, inputs, output):
-    depth, feats, *_, out_inner = inputs
-    ctx.save_for_backward(depth, feats, *inputs[12:16])  # the pixel groups
+    (depth, feats, _ranks_depth, _ranks_feat, *_schedule, _slots, _complete, pixel_ranks_depth, pixel_ranks_bev,
+     pixel_starts, pixel_lengths, _bev_shape, out_inner) = inputs
+    ctx.save_for_backward(depth, feats, pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths)
     ctx.out_inner = out_inner
 
 

@@ -224,3 +224,51 @@ def test_cuda_kernels_load_whole_vectors():
     for name in ("gather_conv", "bev_pool_forward", "bev_pool_backward_depth", "bev_pool_backward_feats"):
         assert "ld.global.nc.v4" in ops(name), name
     assert "ld.global.nc.v2" in ops("bev_pool_forward")  # the 8-byte 4-vectors of half types
+
+
+@ops._mode.custom_op("attbev_test::scaled")
+def _scaled(x: torch.Tensor, factor: float) -> torch.Tensor:
+    return x * factor
+
+
+_scaled.register_fake(lambda x, factor: torch.empty_like(x))
+_scaled.register_autograd(lambda ctx, grad: (grad * ctx.factor, None),
+                          setup_context=lambda ctx, inputs, output: setattr(ctx, "factor", inputs[1]))
+
+
+def _eager_calls(fn):
+    """How many times ``_mode.call(_scaled, ...)`` inside ``fn`` took the op's eager implementation (and fn's result)."""
+    calls, eager = [], _scaled.eager
+    _scaled.eager = lambda *args: calls.append(1) or eager(*args)
+    try:
+        result = fn()
+    finally:
+        _scaled.eager = eager
+    return len(calls), result
+
+
+def test_call_skips_the_dispatcher_only_in_plain_eager():
+    """``_mode.call`` runs the op's function directly in plain eager mode, and the custom op wherever torch has to see
+    it: a gradient needed, torch.compile, fake tensors, the profiler."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    from attbev_warp.ops import _mode
+
+    x, leaf = torch.arange(4.0), torch.arange(4.0, requires_grad=True)
+    run = lambda t: _mode.call(_scaled, t, 3.0)  # noqa: E731
+    n, out = _eager_calls(lambda: run(x))
+    assert n == 1 and torch.equal(out, x * 3)
+    with torch.no_grad():
+        assert _eager_calls(lambda: run(leaf))[0] == 1  # no graph to record
+    n, out = _eager_calls(lambda: run(leaf))
+    assert n == 0 and out.grad_fn is not None
+    out.sum().backward()
+    assert torch.equal(leaf.grad, torch.full((4,), 3.0))
+    with torch.profiler.profile() as prof:
+        assert _eager_calls(lambda: run(x))[0] == 0
+    assert any(e.name == "attbev_test::scaled" for e in prof.events())
+    with FakeTensorMode() as mode:
+        n, out = _eager_calls(lambda: run(mode.from_tensor(x)))
+    assert n == 0 and out.shape == (4,)
+    n, out = _eager_calls(lambda: torch.compile(run, backend="eager", fullgraph=True)(x))
+    assert n == 0 and torch.equal(out, x * 3)

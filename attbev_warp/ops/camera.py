@@ -80,7 +80,7 @@ def frustum_geometry(
     undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans = _frustum_transforms(
         cam2lidar, camera_intrinsics, img_aug, lidar_aug
     )
-    geometry = torch.ops.attbev.frustum_geometry(us, vs, ds, undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans)
+    geometry = _mode.call(_frustum_geometry_op, us, vs, ds, undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans)
     return geometry.view(b, n, ds.shape[0], vs.shape[0], us.shape[0], 3)
 
 
@@ -117,7 +117,7 @@ def _frustum_transforms(cam2lidar, camera_intrinsics, img_aug, lidar_aug):
     return tuple(t.reshape(b * n, *t.shape[2:]).contiguous() for t in (undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans))
 
 
-@torch.library.custom_op("attbev::frustum_geometry", mutates_args=())
+@_mode.custom_op("attbev::frustum_geometry")
 def _frustum_geometry_op(
     us: Tensor, vs: Tensor, ds: Tensor, undo_img_rot: Tensor, img_trans: Tensor, to_lidar_rot: Tensor, to_lidar_trans: Tensor
 ) -> Tensor:
@@ -316,7 +316,7 @@ def bev_pool_plan(
     if geometry.shape[-1] != 3:
         raise ValueError(f"geometry must be [B, N, D, fH, fW, 3], got {tuple(geometry.shape)}")
     lo, size, counts = _bev_grid(xbound, ybound, zbound)
-    tensors = torch.ops.attbev.bev_pool_plan(geometry.float().contiguous(), lo, size, counts, exact_bevfusion)
+    tensors = _mode.call(_bev_pool_plan_op, geometry.float().contiguous(), lo, size, counts, exact_bevfusion)
     starts, lengths, cells = tensors[3:6]
     b = geometry.shape[0]
     depth_shape = tuple(geometry.shape[:5])
@@ -372,7 +372,7 @@ def pixel_groups(ranks_depth: Tensor, ranks_feat: Tensor, ranks_bev: Tensor, pix
     return ranks_depth[order].contiguous(), ranks_bev[order].contiguous(), starts, lengths.contiguous()
 
 
-@torch.library.custom_op("attbev::bev_pool_plan", mutates_args=())
+@_mode.custom_op("attbev::bev_pool_plan")
 def _bev_pool_plan_op(
     geometry: Tensor, lo: List[float], size: List[float], counts: List[int], exact_bevfusion: bool
 ) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -483,7 +483,8 @@ def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor,
     dtype = torch.promote_types(depth.dtype, feats.dtype)
     # The op takes each tensor as its own argument: lists of tensors cost autograd a pytree walk per call.
     # The kernels index their 1-D arrays as contiguous (kernels/common.py load_item): no-ops for plans' tensors.
-    return torch.ops.attbev.bev_pool(
+    return _mode.call(
+        _bev_pool_op,
         depth.to(dtype).contiguous(), _channels_last(feats.to(dtype)), ranks_depth.contiguous(),
         ranks_feat.contiguous(), *(t.contiguous() for t in pool[:6]), pool.slots, pool.complete,
         *(t.contiguous() for t in pixel_groups), bev_shape, out_inner,
@@ -512,7 +513,7 @@ def _vec4_rows(t: Tensor, channels: int) -> Tensor:
     return rows if _warp.aligned(rows, min(rows.shape[1] * rows.element_size(), 16)) else rows.clone()
 
 
-@torch.library.custom_op("attbev::bev_pool", mutates_args=())
+@_mode.custom_op("attbev::bev_pool")
 def _bev_pool_op(
     depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, chunk_start: Tensor, chunk_length: Tensor,
     chunk_dest: Tensor, run_slot: Tensor, run_slots: Tensor, run_dest: Tensor, pool_slots: int, pool_complete: bool,
@@ -545,7 +546,7 @@ def _(depth, feats, *args):
     return depth.new_empty(_bev_out_shape(feats, bev_shape))
 
 
-@torch.library.custom_op("attbev::bev_pool_backward", mutates_args=())
+@_mode.custom_op("attbev::bev_pool_backward")
 def _bev_pool_backward_op(
     grad_out: Tensor, depth: Tensor, feats: Tensor, pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor,
     pixel_starts: Tensor, pixel_lengths: Tensor, out_inner: int,
@@ -668,14 +669,15 @@ def points_to_depth(
         _checks.points(f"points[{i}]", p)
         _checks.tensor(f"points[{i}]", p, device=dev)
     h, w = (int(v) for v in image_size)
-    depth = torch.ops.attbev.points_to_depth(
+    depth = _mode.call(
+        _points_to_depth_op,
         [p if p.dtype == torch.float32 else p.float() for p in points], lidar_aug.float().contiguous(),
         lidar2image.float().reshape(b * n, 4, 4).contiguous(), img_aug.float().reshape(b * n, 4, 4).contiguous(), n, h, w,
     )
     return depth.view(b, n, 1, h, w)
 
 
-@torch.library.custom_op("attbev::points_to_depth", mutates_args=())
+@_mode.custom_op("attbev::points_to_depth")
 def _points_to_depth_op(
     points: List[Tensor], lidar_aug: Tensor, lidar2image: Tensor, img_aug: Tensor, cameras: int, height: int, width: int,
 ) -> Tensor:

@@ -73,11 +73,11 @@ def channel_pool(x: Tensor) -> ChannelPool:
     if _mode.reference():
         return channel_pool_reference(x)
     _check_map(x)
-    avg, mx, _ = torch.ops.attbev.channel_pool(x.contiguous())
+    avg, mx, _ = _mode.call(_channel_pool_op, x.contiguous())
     return ChannelPool(avg, mx)
 
 
-@torch.library.custom_op("attbev::channel_pool", mutates_args=())
+@_mode.custom_op("attbev::channel_pool")
 def _channel_pool_op(x: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     """(avg [B, C], max [B, C], arg int32 [B, C] = flat pixel index of the max)."""
     b, c, h, w = x.shape
@@ -110,7 +110,7 @@ def _(x):
     return x.new_empty((b, c)), x.new_empty((b, c)), x.new_empty((b, c), dtype=torch.int32)
 
 
-@torch.library.custom_op("attbev::channel_pool_backward", mutates_args=())
+@_mode.custom_op("attbev::channel_pool_backward")
 def _channel_pool_backward_op(grad_avg: Tensor, grad_max: Tensor, arg: Tensor, hw: int) -> Tensor:
     b, c = arg.shape
     grad_x = grad_avg.new_empty((b, c, hw))
@@ -165,7 +165,7 @@ def spatial_pool(x: Tensor, channel_scale: Optional[Tensor] = None) -> Tensor:
     if channel_scale is not None:
         _check_scale("channel_scale", channel_scale, tuple(x.shape[:2]), x)
         channel_scale = channel_scale.to(_checks.accumulator_dtype(x.dtype)).contiguous()
-    out, _ = torch.ops.attbev.spatial_pool(x.contiguous(), channel_scale)
+    out, _ = _mode.call(_spatial_pool_op, x.contiguous(), channel_scale)
     return out
 
 
@@ -173,7 +173,7 @@ def _no_scale(x: Tensor) -> Tensor:
     return torch.empty((0, x.shape[1]), dtype=_checks.accumulator_dtype(x.dtype), device=x.device)
 
 
-@torch.library.custom_op("attbev::spatial_pool", mutates_args=())
+@_mode.custom_op("attbev::spatial_pool")
 def _spatial_pool_op(x: Tensor, channel_scale: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
     """(out [B, 2, H, W], arg int32 [B, H, W] = channel of the max)."""
     b, c, h, w = x.shape
@@ -200,7 +200,7 @@ def _(x, channel_scale):
     return x.new_empty((b, 2, h, w)), x.new_empty((b, h, w), dtype=torch.int32)
 
 
-@torch.library.custom_op("attbev::spatial_pool_backward", mutates_args=())
+@_mode.custom_op("attbev::spatial_pool_backward")
 def _spatial_pool_backward_op(
     grad_out: Tensor, x: Tensor, channel_scale: Optional[Tensor], arg: Tensor
 ) -> Tuple[Tensor, Tensor]:
@@ -268,7 +268,7 @@ def cbam_apply(x: Tensor, channel_scale: Tensor, spatial_scale: Tensor) -> Tenso
     _check_scale("spatial_scale", spatial_scale, (b, 1, h, w), x)
     acc = _checks.accumulator_dtype(x.dtype)
     cs, ss = channel_scale.to(acc).contiguous(), spatial_scale.to(acc).contiguous()
-    return torch.ops.attbev.cbam_apply(x.contiguous(), cs, ss)
+    return _mode.call(_cbam_apply_op, x.contiguous(), cs, ss)
 
 
 def _apply(source: Tensor, channel_scale: Tensor, spatial_scale: Tensor, out: Tensor) -> None:
@@ -283,7 +283,7 @@ def _apply(source: Tensor, channel_scale: Tensor, spatial_scale: Tensor, out: Te
     )
 
 
-@torch.library.custom_op("attbev::cbam_apply", mutates_args=())
+@_mode.custom_op("attbev::cbam_apply")
 def _cbam_apply_op(x: Tensor, channel_scale: Tensor, spatial_scale: Tensor) -> Tensor:
     out = torch.empty_like(x)
     with _warp.stream_scope(x):
@@ -296,7 +296,7 @@ def _(x, channel_scale, spatial_scale):
     return torch.empty_like(x)
 
 
-@torch.library.custom_op("attbev::cbam_apply_backward", mutates_args=())
+@_mode.custom_op("attbev::cbam_apply_backward")
 def _cbam_apply_backward_op(
     grad_y: Tensor, x: Tensor, channel_scale: Tensor, spatial_scale: Tensor
 ) -> Tuple[Tensor, Tensor, Tensor]:

@@ -52,11 +52,11 @@ def dynamic_scatter(features: Tensor, point2voxel: Tensor, num_voxels: int, redu
     if reduce not in REDUCE_MODES:
         raise ValueError(f"reduce must be one of {sorted(REDUCE_MODES)}, got {reduce!r}")
     x = features if features.dtype in _NATIVE else features.float()
-    out = torch.ops.attbev.dynamic_scatter(x, point2voxel.long(), num_voxels, reduce)[0]
+    out = _mode.call(_dynamic_scatter_op, x, point2voxel.long(), num_voxels, reduce)[0]
     return out.to(features.dtype)
 
 
-@torch.library.custom_op("attbev::dynamic_scatter", mutates_args=())
+@_mode.custom_op("attbev::dynamic_scatter")
 def _dynamic_scatter_op(
     features: Tensor, point2voxel: Tensor, num_voxels: int, reduce: str
 ) -> Tuple[Tensor, Tensor, Tensor]:
@@ -94,7 +94,7 @@ def _(features, point2voxel, num_voxels, reduce):
     )
 
 
-@torch.library.custom_op("attbev::dynamic_scatter_backward", mutates_args=())
+@_mode.custom_op("attbev::dynamic_scatter_backward")
 def _dynamic_scatter_backward_op(
     grad_out: Tensor, point2voxel: Tensor, bounds: Tensor, argmax: Tensor, reduce: str
 ) -> Tensor:

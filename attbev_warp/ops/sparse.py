@@ -63,7 +63,7 @@ def output_sites(coords: Tensor, spatial_shape: Sequence[int], kernel_size, stri
         raise ValueError(f"batch_size must be >= 1 or None, got {batch_size}")
     # the grid's fill, scan and compaction cost ~ its cells; the hash's ~ the candidates (inputs x taps)
     dense = 0 < cells <= min(DENSE_SITES_MAX_CELLS, DENSE_SITES_PER_CANDIDATE * coords.shape[0] * math.prod(k))
-    sites = torch.ops.attbev.sparse_output_sites(coords.contiguous(), out_shape, k, s, p, batch_size if dense else 0)
+    sites = _mode.call(_output_sites_op, coords.contiguous(), out_shape, k, s, p, batch_size if dense else 0)
     return sites, out_shape
 
 
@@ -75,7 +75,7 @@ DENSE_SITES_MAX_CELLS = 1 << 25
 DENSE_SITES_PER_CANDIDATE = 16
 
 
-@torch.library.custom_op("attbev::sparse_output_sites", mutates_args=())
+@_mode.custom_op("attbev::sparse_output_sites")
 def _output_sites_op(coords: Tensor, out_shape: List[int], kernel: List[int], stride: List[int], padding: List[int],
                      dense_batches: int) -> Tensor:
     """dense_batches > 0: flag the sites on a dense grid of that many batches; 0: hash the candidates."""
@@ -115,10 +115,10 @@ def kernel_map(
     if out_coords.device != in_coords.device:
         raise ValueError(f"out_coords is on {out_coords.device} but in_coords is on {in_coords.device}")
     k, s, p = _triple("kernel_size", kernel_size, 1), _triple("stride", stride, 1), _triple("padding", padding, 0)
-    return torch.ops.attbev.sparse_kernel_map(in_coords.contiguous(), out_coords.contiguous(), list(in_shape), k, s, p)
+    return _mode.call(_kernel_map_op, in_coords.contiguous(), out_coords.contiguous(), list(in_shape), k, s, p)
 
 
-@torch.library.custom_op("attbev::sparse_kernel_map", mutates_args=())
+@_mode.custom_op("attbev::sparse_kernel_map")
 def _kernel_map_op(
     in_coords: Tensor, out_coords: Tensor, in_shape: List[int], kernel: List[int], stride: List[int], padding: List[int]
 ) -> Tensor:
@@ -307,9 +307,9 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
         if pairs.input_starts is not None and pairs.input_starts.shape[0] != features.shape[0] + 1:
             raise ValueError(f"pairs were ordered for {pairs.input_starts.shape[0] - 1} inputs, features has "
                              f"{features.shape[0]} rows")
-        out = torch.ops.attbev.sparse_conv_pairs(features, weight, *pairs)
+        out = _mode.call(_sparse_conv_pairs_op, features, weight, *pairs)
         return out if bias is None else out + bias
-    return torch.ops.attbev.sparse_conv(features, weight, kmap.contiguous(), algorithm, bias)
+    return _mode.call(_sparse_conv_op, features, weight, kmap.contiguous(), algorithm, bias)
 
 
 # Gathered input columns per GEMM block: the memory bound of one convolution. One block covers each encoder layer
@@ -393,7 +393,7 @@ def _convolve(x: Tensor, weight: Tensor, index: Tensor, algorithm: str, bias: Te
     return _conv_through(x, weight.reshape(-1, weight.shape[2]), index, bias)
 
 
-@torch.library.custom_op("attbev::sparse_conv", mutates_args=())
+@_mode.custom_op("attbev::sparse_conv")
 def _sparse_conv_op(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str, bias: Optional[Tensor]) -> Tensor:
     return _convolve(features, weight.permute(1, 2, 0), kmap, algorithm, bias)
 
@@ -429,7 +429,7 @@ def _sparse_conv_backward(ctx, grad_out):
     return grad_features, grad_weight.to(weight.dtype), None, None, grad_bias
 
 
-@torch.library.custom_op("attbev::sparse_conv_weight_grad", mutates_args=())
+@_mode.custom_op("attbev::sparse_conv_weight_grad")
 def _weight_grad_op(features: Tensor, grad_out: Tensor, kmap: Tensor) -> Tensor:
     """d weight [Cout, K, Cin] of sparse_conv = grad_out^T @ columns, summed over the row blocks in order."""
     k, cin, cout = kmap.shape[0], features.shape[1], grad_out.shape[1]
@@ -502,7 +502,7 @@ def _pairs_conv(x: Tensor, weight: Tensor, targets: Tensor, sources: Tensor, cou
     return _sum_pair_rows(products, order, starts).to(x.dtype)
 
 
-@torch.library.custom_op("attbev::sparse_conv_pairs", mutates_args=())
+@_mode.custom_op("attbev::sparse_conv_pairs")
 def _sparse_conv_pairs_op(features: Tensor, weight: Tensor, outputs: Tensor, inputs: Tensor, counts: List[int],
                           by_output: Tensor, output_starts: Tensor, by_input: Optional[Tensor],
                           input_starts: Optional[Tensor]) -> Tensor:

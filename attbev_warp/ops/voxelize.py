@@ -170,10 +170,10 @@ def voxelize(
             raise ValueError(
                 f"batch_index must be [N] with N = points.shape[0] = {points.shape[0]}, got {tuple(batch_index.shape)}"
             )
-    return Voxels(*torch.ops.attbev.voxelize(points, batch_index, list(voxel_size), list(point_cloud_range), ordered))
+    return Voxels(*_mode.call(_voxelize_op, points, batch_index, list(voxel_size), list(point_cloud_range), ordered))
 
 
-@torch.library.custom_op("attbev::voxelize", mutates_args=())
+@_mode.custom_op("attbev::voxelize")
 def _voxelize_op(
     points: Tensor,
     batch_index: Optional[Tensor],
@@ -278,10 +278,10 @@ def unique_keys(keys: Tensor, *, ordered: bool = True) -> UniqueKeys:
         items, counts int32 [M])``.
     """
     _checks.tensor("keys", keys, ndim=1, dtypes=(torch.int64,))
-    return UniqueKeys(*torch.ops.attbev.unique_keys(keys, ordered))
+    return UniqueKeys(*_mode.call(_unique_keys_op, keys, ordered))
 
 
-@torch.library.custom_op("attbev::unique_keys", mutates_args=())
+@_mode.custom_op("attbev::unique_keys")
 def _unique_keys_op(keys: Tensor, ordered: bool) -> Tuple[Tensor, Tensor, Tensor]:
     n, dev = keys.shape[0], keys.device
     if n == 0:
@@ -347,11 +347,11 @@ def hard_voxelize(
     _checks.positive_int("max_points", max_points)
     _checks.positive_int("max_voxels", max_voxels)
     return HardVoxels(
-        *torch.ops.attbev.hard_voxelize(points, list(voxel_size), list(point_cloud_range), max_points, max_voxels)
+        *_mode.call(_hard_voxelize_op, points, list(voxel_size), list(point_cloud_range), max_points, max_voxels)
     )
 
 
-@torch.library.custom_op("attbev::hard_voxelize", mutates_args=())
+@_mode.custom_op("attbev::hard_voxelize")
 def _hard_voxelize_op(
     points: Tensor, voxel_size: List[float], point_cloud_range: List[float], max_points: int, max_voxels: int
 ) -> Tuple[Tensor, Tensor, Tensor]:

@@ -101,3 +101,19 @@ for _t in (wp.int32, wp.int64, wp.float16, wp.bfloat16, wp.float32, wp.float64):
 
     @wp.func_native(f"return a.data[{_OFFSET['i, j']}];")
     def load_item(a: wp.array2d[_t], i: int, j: int) -> _t: ...  # noqa: F811
+
+
+# The sum over the 32 lanes of a CUDA warp, in every lane (register shuffles, no shared memory). CUDA only: a CPU
+# launch runs its threads one after another, there is no warp to sum over (v comes back as it is); the kernels that
+# call it are launched on CUDA devices only, with a warp's lanes as the launch's inner dimension of 32.
+_WARP_SUM = """
+#if defined(__CUDA_ARCH__)
+    for (int o = 16; o > 0; o >>= 1) v += __shfl_xor_sync(0xffffffff, v, o);
+#endif
+    return v;
+"""
+
+for _t in (wp.float32, wp.float64):
+
+    @wp.func_native(_WARP_SUM)
+    def warp_sum(v: _t) -> _t: ...

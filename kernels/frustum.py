@@ -17,7 +17,7 @@ from typing import Any
 
 import warp as wp
 
-from .common import DATA_ACCUMULATOR_TYPES, VEC4_TYPES, load_item, load_vector
+from .common import DATA_ACCUMULATOR_TYPES, VEC4_TYPES, load_item, load_vector, warp_sum
 
 # Backward kernels are written out; Warp's adjoints are never generated.
 wp.set_module_options({"enable_backward": False})
@@ -367,6 +367,72 @@ def bev_pool_backward_feats(
 
 
 @wp.func
+def point_grads(grad_out: wp.array[Any], cell: int, c4: int, g: int, f: Any, d: Any) -> Any:
+    """(lane g's part of d depth = grad_out[cell] . feats, its 4 channels of grad_out[cell] * depth)."""
+    v = load_vector(grad_out, cell * c4 + g)
+    return wp.dot(v, f), v * d
+
+
+@wp.kernel
+def bev_pool_backward_warp(
+    grad_out: wp.array[Any],
+    feats: wp.array[Any],
+    depth: wp.array[Any],
+    pixel_ranks_depth: wp.array[wp.int32],
+    pixel_ranks_bev: wp.array[wp.int32],
+    pixel_starts: wp.array[wp.int32],
+    pixel_lengths: wp.array[wp.int32],
+    channels: int,
+    # outputs
+    grad_depth: wp.array[Any],
+    grad_feats: wp.array[Any],
+):
+    """Both gradients in one pass, one CUDA warp per pixel: launch (pixels, 32) on CUDA only, C <= 128.
+
+    Lane g < C4 holds feats[q, 4g..4g+3]. For each of q's points (4 at a time) the lanes read its cell's
+    grad_out row once, coalesced (the two-kernel backward reads it twice, the depth kernel one row per
+    thread): the warp sum of the row's dot with feats[q] is the point's d depth, and row * depth adds up
+    d feats[q] in registers. Fixed order, no atomics. Lanes past the row read its last vector (in bounds)
+    against zero feats and store nothing. Pixels in memory order, 8 warps per block: on the H200 (real rig,
+    C = 80) 188 us against 202-260 us taking them column by column (column_major_pixel) or 32 warps per block.
+    """
+    q, lane = wp.tid()
+    c4 = (channels + 3) / 4
+    g = wp.min(lane, c4 - 1)
+    acc = wp.vector(length=4, dtype=depth.dtype)
+    f = wp.vector(length=4, dtype=depth.dtype)
+    if lane < c4:
+        f = load_vector(feats, q * c4 + g)
+    t = load_item(pixel_starts, q)
+    end = t + load_item(pixel_lengths, q)
+    while t + 3 < end:
+        d0, d1 = load_item(pixel_ranks_depth, t), load_item(pixel_ranks_depth, t + 1)
+        d2, d3 = load_item(pixel_ranks_depth, t + 2), load_item(pixel_ranks_depth, t + 3)
+        s0, v0 = point_grads(grad_out, load_item(pixel_ranks_bev, t), c4, g, f, load_item(depth, d0))
+        s1, v1 = point_grads(grad_out, load_item(pixel_ranks_bev, t + 1), c4, g, f, load_item(depth, d1))
+        s2, v2 = point_grads(grad_out, load_item(pixel_ranks_bev, t + 2), c4, g, f, load_item(depth, d2))
+        s3, v3 = point_grads(grad_out, load_item(pixel_ranks_bev, t + 3), c4, g, f, load_item(depth, d3))
+        acc = acc + v0 + v1 + v2 + v3
+        s0, s1, s2, s3 = warp_sum(s0), warp_sum(s1), warp_sum(s2), warp_sum(s3)
+        if lane < 4:  # every lane has the four sums: lanes 0..3 store one each
+            grad_depth[wp.where(lane < 2, wp.where(lane == 0, d0, d1), wp.where(lane == 2, d2, d3))] = wp.where(
+                lane < 2, wp.where(lane == 0, s0, s1), wp.where(lane == 2, s2, s3))
+        t += 4
+    while t < end:
+        d = load_item(pixel_ranks_depth, t)
+        s, v = point_grads(grad_out, load_item(pixel_ranks_bev, t), c4, g, f, load_item(depth, d))
+        acc += v
+        s = warp_sum(s)
+        if lane == 0:
+            grad_depth[d] = s
+        t += 1
+    if lane < c4:
+        c = g * 4
+        for i in range(wp.min(channels - c, 4)):
+            grad_feats[q * channels + c + i] = acc[i]
+
+
+@wp.func
 def pixel_base(q: int, depth_bins: int, pixels: int) -> int:
     """Frustum index of depth bin 0 of (camera, pixel) q in a [cams, D, pixels] frustum; bin d is + d * pixels."""
     return (q / pixels) * depth_bins * pixels + q % pixels
@@ -479,5 +545,10 @@ BEV_POOL_BACKWARD_FEATS = {
     t: wp.overload(
         bev_pool_backward_feats, {"grad_out": wp.array[VEC4_TYPES[t]], "depth": wp.array[t], "grad_feats": wp.array[t]}
     )
+    for t in FLOAT_TYPES
+}
+BEV_POOL_BACKWARD_WARP = {
+    t: wp.overload(bev_pool_backward_warp, {"grad_out": wp.array[VEC4_TYPES[t]], "feats": wp.array[VEC4_TYPES[t]],
+                                            "depth": wp.array[t], "grad_depth": wp.array[t], "grad_feats": wp.array[t]})
     for t in FLOAT_TYPES
 }

@@ -89,35 +89,38 @@ def test_ray_order_is_camera_column_depth_bin():
 
 
 @pytest.mark.parametrize("exact", [False, True])
-@pytest.mark.parametrize("b, n, chunk", [(1, 2, 2), (2, 3, 2), (2, 3, camera.DEFAULT_CHUNK)])
-def test_bev_pool_matches_lifted_reference(device, b, n, chunk, exact):
+@pytest.mark.parametrize("b, n, chunk, c", [(1, 2, 2, 4), (2, 3, 2, 8), (2, 3, camera.DEFAULT_CHUNK, 24)])
+def test_bev_pool_matches_lifted_reference(device, b, n, chunk, exact, c):
+    """C = 4 / 8 / 24: one, two and six 4-vectors of channels per feats row."""
     rig = random_rig(b, n)
     geometry = camera.frustum_geometry_reference(*rig, **SMALL).to(device)
     plan = camera.bev_pool_plan(geometry, **BOUNDS, exact_bevfusion=exact, chunk=chunk)
     if chunk == 2:  # cells of several chunks (summed through slots) and of one
         assert plan.pool.slots > 0 and (plan.pool.chunk_dest >= 0).any()
-    depth, feats = pool_inputs(geometry, device=device)
-    torch.full((b * 4 * 40 * 40 * 4,), float("nan"), device=device)  # leave NaNs where the next buffer comes from
+    depth, feats = pool_inputs(geometry, c=c, device=device)
+    torch.full((b * c * 40 * 40 * 4,), float("nan"), device=device)  # leave NaNs where the next buffer comes from
     got = camera.bev_pool(depth, feats, plan)  # its schedule writes every cell: no zero fill
     want = camera.bev_pool_reference(depth, feats, geometry, **BOUNDS, exact_bevfusion=exact)
-    assert got.shape == (b, 4, 40, 40) and got.is_contiguous(memory_format=torch.channels_last)  # one z cell
+    assert got.shape == (b, c, 40, 40) and got.is_contiguous(memory_format=torch.channels_last)  # one z cell
     torch.testing.assert_close(got, want)
     # Some frustum points fall outside the grid, some inside: the case is not trivial.
     assert 0 < plan.ranks_depth.shape[0] < depth.numel()
 
 
-def test_bev_pool_z_layout_and_channels_last(device):
+@pytest.mark.parametrize("c", [5, 16])
+def test_bev_pool_z_layout_and_channels_last(device, c):
     rig = random_rig(1, 2)
     geometry = camera.frustum_geometry_reference(*rig, **SMALL).to(device)
     bounds = dict(BOUNDS, zbound=(-6.0, 6.0, 4.0))  # Z = 3: channel = z * C + c
     plan = camera.bev_pool_plan(geometry, **bounds)
-    depth, feats = pool_inputs(geometry, c=5, device=device)
+    depth, feats = pool_inputs(geometry, c=c, device=device)
     want = camera.bev_pool_reference(depth, feats, geometry, **bounds)
-    assert want.shape == (1, 15, 40, 40)
+    assert want.shape == (1, 3 * c, 40, 40)
     torch.testing.assert_close(camera.bev_pool(depth, feats, plan), want)
     channels_last = feats.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
     torch.testing.assert_close(camera.bev_pool(depth, channels_last, plan), want)
-    torch.testing.assert_close(camera.bev_pool(depth, feats[:, :, ::2], plan), want[:, [c for z in range(3) for c in range(z * 5, z * 5 + 5, 2)]])
+    every_other = [k for z in range(3) for k in range(z * c, z * c + c, 2)]
+    torch.testing.assert_close(camera.bev_pool(depth, feats[:, :, ::2], plan), want[:, every_other])
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
@@ -172,21 +175,23 @@ def test_bev_pool_gradcheck(device):
     assert torch.autograd.gradcheck(lambda d, f: camera.bev_pool(d, f, plan), (depth, feats))
 
 
-@pytest.mark.parametrize("chunk", [3, camera.DEFAULT_CHUNK])
-def test_bev_pool_backward_matches_reference_and_is_deterministic(device, chunk):
+@pytest.mark.parametrize("chunk, c", [(3, 6), (camera.DEFAULT_CHUNK, 6), (camera.DEFAULT_CHUNK, 132)])
+def test_bev_pool_backward_matches_reference_and_is_deterministic(device, chunk, c):
+    """c = 6: padded 4-vector rows; on CUDA c = 132 (more than a warp's 32 lanes of 4) takes the two-kernel backward."""
     rig = random_rig(1, 3, seed=4)
     geometry = camera.frustum_geometry_reference(*rig, **SMALL).to(device)
     plan = camera.bev_pool_plan(geometry, **BOUNDS, chunk=chunk)
-    depth, feats = pool_inputs(geometry, c=6, dtype=torch.float32, device=device)
+    depth, feats = pool_inputs(geometry, c=c, dtype=torch.float32, device=device)
     depth.requires_grad_(True)
     feats.requires_grad_(True)
+    grad = torch.randn(camera.bev_pool(depth, feats, plan).shape, generator=torch.Generator().manual_seed(5)).to(device)
     grads = []
     for _ in range(2):
         out = camera.bev_pool(depth, feats, plan)
-        grads.append(torch.autograd.grad(out, (depth, feats), torch.ones_like(out) * 0.5))
+        grads.append(torch.autograd.grad(out, (depth, feats), grad))
     assert all(torch.equal(a, b) for a, b in zip(*grads))
     ref = camera.bev_pool_reference(depth, feats, geometry, **BOUNDS)
-    want = torch.autograd.grad(ref, (depth, feats), torch.ones_like(ref) * 0.5)
+    want = torch.autograd.grad(ref, (depth, feats), grad)
     for g, w in zip(grads[0], want):
         torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
 

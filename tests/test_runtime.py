@@ -221,8 +221,10 @@ def test_cuda_kernels_load_whole_vectors():
         return "".join(v for k, v in out.items() if k.startswith(name + "_"))
     for name in ("gather_rows", "gather_columns"):
         assert "ld.global.nc.v4" in ops(name) and "st.global.v4" in ops(name), name
-    for name in ("gather_conv", "bev_pool_forward", "bev_pool_backward_depth", "bev_pool_backward_feats"):
+    for name in ("gather_conv", "bev_pool_forward", "bev_pool_backward_depth", "bev_pool_backward_feats",
+                 "bev_pool_backward_warp"):
         assert "ld.global.nc.v4" in ops(name), name
+    assert "shfl.sync" in ops("bev_pool_backward_warp")  # lanes sum through register shuffles
     assert "ld.global.nc.v2" in ops("bev_pool_forward")  # the 8-byte 4-vectors of half types
 
 

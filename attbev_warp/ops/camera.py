@@ -562,6 +562,13 @@ def _bev_pool_backward_op(
     pixel_groups = pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths
     wt = _warp.wp_dtype(depth.dtype)
     with _warp.stream_scope(depth):
+        if depth.device.type == "cuda" and c <= 128:  # a warp per pixel, a lane per 4 channels (warp shuffles)
+            _warp.launch(
+                K.BEV_POOL_BACKWARD_WARP[wt], (pixel_starts.shape[0], 32),
+                [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), _flat(depth), *pixel_groups, c],
+                [_flat(grad_depth), _flat(grad_feats)], depth,
+            )
+            return grad_depth, grad_feats
         width = depth.shape[2]  # D: a pixel has at most one point per depth bin
         _warp.launch(
             K.BEV_POOL_BACKWARD_DEPTH[wt], (pixel_starts.shape[0], width),

@@ -6,8 +6,10 @@ Rules it enforces, so that no op has to remember them:
 * Tensors are wrapped with ``requires_grad=False`` (a grad-requiring tensor would
   otherwise get a ``.grad`` allocated behind the caller's back) and, for kernel
   arguments, as the cheap ctypes descriptor.
-* Launches of one op run on torch's current CUDA stream (``stream_scope``), so
-  they are ordered with the torch work around them without any synchronisation.
+* Every launch, scan and sort runs on torch's current CUDA stream of its tensors'
+  device (``launch`` passes that stream; ``scan`` / ``radix_sort_pairs`` switch
+  Warp's for the call), so it is ordered with the torch work around it without
+  any synchronisation, and ops need no stream handling of their own.
 * torch allocates every output; Warp only ever sees views of torch memory.
 """
 
@@ -50,10 +52,14 @@ def _warp_stream(torch_stream: torch.cuda.Stream) -> wp.Stream:
     return wp.stream_from_torch(torch_stream)
 
 
-def stream_scope(t: torch.Tensor):
-    """Context that puts this op's Warp launches on torch's current stream of ``t``'s device.
+def torch_stream(t: torch.Tensor) -> wp.Stream | None:
+    """Warp's wrapper of torch's current stream on ``t``'s device (None on CPU)."""
+    return _warp_stream(torch.cuda.current_stream(t.device)) if t.is_cuda else None
 
-    One scope per op, not per launch; a no-op on CPU and where Warp already uses that stream.
+
+def stream_scope(t: torch.Tensor):
+    """Context that makes torch's current stream of ``t``'s device Warp's current stream, for the wp.utils
+    routines (which take no stream); a no-op on CPU and where Warp already uses that stream.
     """
     if not t.is_cuda:
         return contextlib.nullcontext()
@@ -152,7 +158,7 @@ def launch(kernel, dim, inputs, outputs, like: torch.Tensor) -> None:
                 cmd.set_param_at_index_from_ctype(i, a)
             else:
                 cmd.set_param_at_index(i, a)
-    cmd.launch()
+    cmd.launch(torch_stream(like))
 
 
 def radix_sort_pairs(keys: torch.Tensor, values: torch.Tensor, count: int, end_bit: int) -> None:
@@ -162,10 +168,12 @@ def radix_sort_pairs(keys: torch.Tensor, values: torch.Tensor, count: int, end_b
     half is scratch); only bits ``[0, end_bit)`` of the non-negative keys are used.
     """
     if count > 1:
-        wp.utils.radix_sort_pairs(array(keys), array(values), count, 0, max(end_bit, 1))
+        with stream_scope(keys):
+            wp.utils.radix_sort_pairs(array(keys), array(values), count, 0, max(end_bit, 1))
 
 
 def scan(values: torch.Tensor, out: torch.Tensor, inclusive: bool) -> None:
     """Prefix sum of a 1-D tensor into ``out`` (same length and dtype)."""
     if values.numel() > 0:
-        wp.utils.array_scan(array(values), array(out), inclusive=inclusive)
+        with stream_scope(values):
+            wp.utils.array_scan(array(values), array(out), inclusive=inclusive)

@@ -123,15 +123,14 @@ def _frustum_geometry_op(
 ) -> Tensor:
     cams, depth_bins, pixels = undo_img_rot.shape[0], ds.shape[0], vs.shape[0] * us.shape[0]
     geometry = us.new_empty((cams, depth_bins, pixels, 3))
-    with _warp.stream_scope(us):
-        _warp.launch(
-            K.frustum_points,
-            (cams, depth_bins, pixels),
-            [us, vs, ds, _warp.arg(undo_img_rot, 2), _warp.arg(img_trans, 1), _warp.arg(to_lidar_rot, 2),
-             _warp.arg(to_lidar_trans, 1)],
-            [geometry],
-            us,
-        )
+    _warp.launch(
+        K.frustum_points,
+        (cams, depth_bins, pixels),
+        [us, vs, ds, _warp.arg(undo_img_rot, 2), _warp.arg(img_trans, 1), _warp.arg(to_lidar_rot, 2),
+         _warp.arg(to_lidar_trans, 1)],
+        [geometry],
+        us,
+    )
     return geometry
 
 
@@ -384,38 +383,37 @@ def _bev_pool_plan_op(
     cell = torch.empty(total, **i32)
     kept = torch.empty(total, **i32)
     kept_rank = torch.empty(total, **i32)
-    with _warp.stream_scope(geometry):
-        _warp.launch(
-            K.frustum_cells,
-            total,
-            [geometry.view(total, 3), wp.vec3(lo), wp.vec3(size), wp.vec3i(counts), total // b, int(exact_bevfusion)],
-            [cell, kept],
-            geometry,
-        )
-        _warp.scan(kept, kept_rank, inclusive=True)
-        k = int(kept_rank[total - 1]) if total else 0  # host sync: the number of kept points
-        sorted_cells = torch.empty(2 * k, **i32)  # compacted, then sorted in place (2k: the radix sort's scratch half)
-        order = torch.empty(2 * k, **i32)
-        depth_idx = torch.empty(k, **i32)
-        feat_idx = torch.empty(k, **i32)
-        _warp.launch(K.compact_frustum_points, total, [cell, kept, kept_rank, d, pixels], [sorted_cells, depth_idx, feat_idx],
-                     geometry)
-        order[:k] = torch.arange(k, **i32)
-        _warp.radix_sort_pairs(sorted_cells, order, k, max((b * gz * gx * gy - 1).bit_length(), 1))
-        ranks_depth = torch.empty(k, **i32)
-        ranks_feat = torch.empty(k, **i32)
-        _warp.launch(K.gather_by_order, k, [order, depth_idx], [ranks_depth], geometry)
-        _warp.launch(K.gather_by_order, k, [order, feat_idx], [ranks_feat], geometry)
-        interval_starts, interval_lengths, interval_cells = _runs(sorted_cells, k, geometry)
-        # Group by pixel straight from the frustum order (a pixel's points are its depth bins).
-        pixel_lengths = torch.empty(b * n * pixels, **i32)
-        pixel_starts = torch.empty(b * n * pixels, **i32)
-        pixel_ranks_depth = torch.empty(k, **i32)
-        pixel_ranks_bev = torch.empty(k, **i32)
-        _warp.launch(K.count_pixel_points, b * n * pixels, [kept, d, pixels], [pixel_lengths], geometry)
-        _warp.scan(pixel_lengths, pixel_starts, inclusive=False)
-        _warp.launch(K.group_by_pixel, b * n * pixels, [kept, cell, pixel_starts, d, pixels],
-                     [pixel_ranks_depth, pixel_ranks_bev], geometry)
+    _warp.launch(
+        K.frustum_cells,
+        total,
+        [geometry.view(total, 3), wp.vec3(lo), wp.vec3(size), wp.vec3i(counts), total // b, int(exact_bevfusion)],
+        [cell, kept],
+        geometry,
+    )
+    _warp.scan(kept, kept_rank, inclusive=True)
+    k = int(kept_rank[total - 1]) if total else 0  # host sync: the number of kept points
+    sorted_cells = torch.empty(2 * k, **i32)  # compacted, then sorted in place (2k: the radix sort's scratch half)
+    order = torch.empty(2 * k, **i32)
+    depth_idx = torch.empty(k, **i32)
+    feat_idx = torch.empty(k, **i32)
+    _warp.launch(K.compact_frustum_points, total, [cell, kept, kept_rank, d, pixels], [sorted_cells, depth_idx, feat_idx],
+                 geometry)
+    order[:k] = torch.arange(k, **i32)
+    _warp.radix_sort_pairs(sorted_cells, order, k, max((b * gz * gx * gy - 1).bit_length(), 1))
+    ranks_depth = torch.empty(k, **i32)
+    ranks_feat = torch.empty(k, **i32)
+    _warp.launch(K.gather_by_order, k, [order, depth_idx], [ranks_depth], geometry)
+    _warp.launch(K.gather_by_order, k, [order, feat_idx], [ranks_feat], geometry)
+    interval_starts, interval_lengths, interval_cells = _runs(sorted_cells, k, geometry)
+    # Group by pixel straight from the frustum order (a pixel's points are its depth bins).
+    pixel_lengths = torch.empty(b * n * pixels, **i32)
+    pixel_starts = torch.empty(b * n * pixels, **i32)
+    pixel_ranks_depth = torch.empty(k, **i32)
+    pixel_ranks_bev = torch.empty(k, **i32)
+    _warp.launch(K.count_pixel_points, b * n * pixels, [kept, d, pixels], [pixel_lengths], geometry)
+    _warp.scan(pixel_lengths, pixel_starts, inclusive=False)
+    _warp.launch(K.group_by_pixel, b * n * pixels, [kept, cell, pixel_starts, d, pixels],
+                 [pixel_ranks_depth, pixel_ranks_bev], geometry)
     return (ranks_depth, ranks_feat, sorted_cells[:k].clone(), interval_starts, interval_lengths, interval_cells,
             pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths)
 
@@ -529,14 +527,13 @@ def _bev_pool_op(
     partial = depth.new_empty((pool_slots, c), dtype=_checks.accumulator_dtype(depth.dtype))
     rows = _vec4_rows(feats, c)  # held until the launch is queued (a descriptor does not keep its tensor alive)
     wt = _warp.wp_dtype(depth.dtype)
-    with _warp.stream_scope(depth):
-        _warp.launch(
-            K.BEV_POOL_FORWARD[wt], (chunk_start.shape[0], -(-c // 4)),
-            [_flat(depth), _warp.arg(rows, 1), ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest, c, out_inner],
-            [out.view(-1), partial], depth,
-        )
-        _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
-                     [partial, run_slot, run_slots, run_dest, c, out_inner], [out.view(-1)], depth)
+    _warp.launch(
+        K.BEV_POOL_FORWARD[wt], (chunk_start.shape[0], -(-c // 4)),
+        [_flat(depth), _warp.arg(rows, 1), ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest, c, out_inner],
+        [out.view(-1), partial], depth,
+    )
+    _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
+                 [partial, run_slot, run_slots, run_dest, c, out_inner], [out.view(-1)], depth)
     return out
 
 
@@ -561,26 +558,25 @@ def _bev_pool_backward_op(
     grad_feats = torch.empty_like(feats)  # same (channels-last) storage as feats; every pixel is written
     pixel_groups = pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths
     wt = _warp.wp_dtype(depth.dtype)
-    with _warp.stream_scope(depth):
-        if depth.device.type == "cuda" and c <= 128:  # a warp per pixel, a lane per 4 channels (warp shuffles)
-            _warp.launch(
-                K.BEV_POOL_BACKWARD_WARP[wt], (pixel_starts.shape[0], 32),
-                [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), _flat(depth), *pixel_groups, c],
-                [_flat(grad_depth), _flat(grad_feats)], depth,
-            )
-            return grad_depth, grad_feats
-        width = depth.shape[2]  # D: a pixel has at most one point per depth bin
+    if depth.device.type == "cuda" and c <= 128:  # a warp per pixel, a lane per 4 channels (warp shuffles)
         _warp.launch(
-            K.BEV_POOL_BACKWARD_DEPTH[wt], (pixel_starts.shape[0], width),
-            [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), *pixel_groups, c, width, *depth.shape[3:]],
-            [_flat(grad_depth)], depth,
+            K.BEV_POOL_BACKWARD_WARP[wt], (pixel_starts.shape[0], 32),
+            [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), _flat(depth), *pixel_groups, c],
+            [_flat(grad_depth), _flat(grad_feats)], depth,
         )
-        _warp.launch(
-            K.BEV_POOL_BACKWARD_FEATS[wt], (pixel_starts.shape[0], -(-c // 4)),
-            [_warp.arg(grad_rows, 1), _flat(depth), pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths, c,
-             *depth.shape[3:]],
-            [_flat(grad_feats)], depth,
-        )
+        return grad_depth, grad_feats
+    width = depth.shape[2]  # D: a pixel has at most one point per depth bin
+    _warp.launch(
+        K.BEV_POOL_BACKWARD_DEPTH[wt], (pixel_starts.shape[0], width),
+        [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), *pixel_groups, c, width, *depth.shape[3:]],
+        [_flat(grad_depth)], depth,
+    )
+    _warp.launch(
+        K.BEV_POOL_BACKWARD_FEATS[wt], (pixel_starts.shape[0], -(-c // 4)),
+        [_warp.arg(grad_rows, 1), _flat(depth), pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths, c,
+         *depth.shape[3:]],
+        [_flat(grad_feats)], depth,
+    )
     return grad_depth, grad_feats
 
 
@@ -691,17 +687,16 @@ def _points_to_depth_op(
     """One launch per cloud, reading its x, y, z columns in place (any row stride): no concatenated copy, no
     per-point sample ids, and lidar_aug is inverted in the kernel (no host sync)."""
     depth = torch.full((lidar2image.shape[0], height * width), float("inf"), device=lidar2image.device)
-    with _warp.stream_scope(depth):
-        for i, cloud in enumerate(points):
-            _warp.launch(
-                K.project_points_nearest,
-                (cloud.shape[0], cameras),
-                [cloud, i, cameras, _warp.arg(lidar_aug, 2), _warp.arg(lidar2image, 2), _warp.arg(img_aug, 2), height,
-                 width],
-                [depth],
-                depth,
-            )
-        _warp.launch(K.clear_empty_pixels, tuple(depth.shape), [], [depth], depth)
+    for i, cloud in enumerate(points):
+        _warp.launch(
+            K.project_points_nearest,
+            (cloud.shape[0], cameras),
+            [cloud, i, cameras, _warp.arg(lidar_aug, 2), _warp.arg(lidar2image, 2), _warp.arg(img_aug, 2), height,
+             width],
+            [depth],
+            depth,
+        )
+    _warp.launch(K.clear_empty_pixels, tuple(depth.shape), [], [depth], depth)
     return depth
 
 

@@ -94,13 +94,12 @@ def _channel_pool_op(x: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
 
     wt = _warp.wp_dtype(x.dtype)
     part = partials(lanes)
-    with _warp.stream_scope(x):
-        _warp.launch(K.CHANNEL_POOL_PARTIALS[wt], (rows, lanes), [x.view(rows, hw), lanes], list(part), x)
-        if lanes > FINISH_LANES:
-            fewer = partials(FINISH_LANES)
-            _warp.launch(K.CHANNEL_POOL_COMBINE[wt], (rows, FINISH_LANES), list(part), list(fewer), x)
-            part = fewer
-        _warp.launch(K.CHANNEL_POOL_FINISH[wt], rows, [*part, hw], [avg.view(-1), mx.view(-1), arg.view(-1)], x)
+    _warp.launch(K.CHANNEL_POOL_PARTIALS[wt], (rows, lanes), [x.view(rows, hw), lanes], list(part), x)
+    if lanes > FINISH_LANES:
+        fewer = partials(FINISH_LANES)
+        _warp.launch(K.CHANNEL_POOL_COMBINE[wt], (rows, FINISH_LANES), list(part), list(fewer), x)
+        part = fewer
+    _warp.launch(K.CHANNEL_POOL_FINISH[wt], rows, [*part, hw], [avg.view(-1), mx.view(-1), arg.view(-1)], x)
     return avg, mx, arg
 
 
@@ -115,14 +114,13 @@ def _channel_pool_backward_op(grad_avg: Tensor, grad_max: Tensor, arg: Tensor, h
     b, c = arg.shape
     grad_x = grad_avg.new_empty((b, c, hw))
     acc = _checks.accumulator_dtype(grad_avg.dtype)
-    with _warp.stream_scope(grad_avg):
-        _warp.launch(
-            K.CHANNEL_POOL_BACKWARD[_warp.wp_dtype(grad_avg.dtype)],
-            b * c * hw,
-            [grad_avg.to(acc).contiguous().view(-1), grad_max.to(acc).contiguous().view(-1), arg.view(-1), hw],
-            [grad_x.view(-1)],
-            grad_avg,
-        )
+    _warp.launch(
+        K.CHANNEL_POOL_BACKWARD[_warp.wp_dtype(grad_avg.dtype)],
+        b * c * hw,
+        [grad_avg.to(acc).contiguous().view(-1), grad_max.to(acc).contiguous().view(-1), arg.view(-1), hw],
+        [grad_x.view(-1)],
+        grad_avg,
+    )
     return grad_x
 
 
@@ -188,9 +186,8 @@ def _spatial_pool_op(x: Tensor, channel_scale: Optional[Tensor]) -> Tuple[Tensor
     part = (torch.empty((b, groups, hw), **acc), torch.empty((b, groups, hw), **acc),
             torch.empty((b, groups, hw), dtype=torch.int32, device=x.device))
     wt = _warp.wp_dtype(x.dtype)
-    with _warp.stream_scope(x):
-        _warp.launch(K.SPATIAL_POOL_PARTIALS[wt], (b, groups, hw), [x.view(b, c, hw), scale, size], list(part), x)
-        _warp.launch(K.SPATIAL_POOL_FINISH[wt], (b, hw), [*part, c], [out.view(b, 2, hw), arg.view(b, hw)], x)
+    _warp.launch(K.SPATIAL_POOL_PARTIALS[wt], (b, groups, hw), [x.view(b, c, hw), scale, size], list(part), x)
+    _warp.launch(K.SPATIAL_POOL_FINISH[wt], (b, hw), [*part, c], [out.view(b, 2, hw), arg.view(b, hw)], x)
     return out, arg
 
 
@@ -212,15 +209,14 @@ def _spatial_pool_backward_op(
     grad_x = torch.empty_like(x)
     grad_scale = torch.empty((0 if channel_scale is None else b, c), dtype=_checks.accumulator_dtype(x.dtype), device=x.device)
     wt = _warp.wp_dtype(x.dtype)
-    with _warp.stream_scope(x):
-        _warp.launch(K.SPATIAL_POOL_BACKWARD_X[wt], x.numel(), [g, scale.view(-1), arg.view(-1), c, hw], [grad_x.view(-1)], x)
-        if channel_scale is not None and x.numel():
-            lanes = _lanes(b * c, hw)
-            part = torch.empty((b * c, lanes), dtype=_checks.accumulator_dtype(x.dtype), device=x.device)
-            _warp.launch(
-                K.SPATIAL_SCALE_GRAD_PARTIALS[wt], (b * c, lanes), [x.view(-1), g, arg.view(-1), c, hw, lanes], [part], x
-            )
-            grad_scale = _sum_rows(part, x).view(b, c)
+    _warp.launch(K.SPATIAL_POOL_BACKWARD_X[wt], x.numel(), [g, scale.view(-1), arg.view(-1), c, hw], [grad_x.view(-1)], x)
+    if channel_scale is not None and x.numel():
+        lanes = _lanes(b * c, hw)
+        part = torch.empty((b * c, lanes), dtype=_checks.accumulator_dtype(x.dtype), device=x.device)
+        _warp.launch(
+            K.SPATIAL_SCALE_GRAD_PARTIALS[wt], (b * c, lanes), [x.view(-1), g, arg.view(-1), c, hw, lanes], [part], x
+        )
+        grad_scale = _sum_rows(part, x).view(b, c)
     return grad_x, grad_scale
 
 
@@ -286,8 +282,7 @@ def _apply(source: Tensor, channel_scale: Tensor, spatial_scale: Tensor, out: Te
 @_mode.custom_op("attbev::cbam_apply")
 def _cbam_apply_op(x: Tensor, channel_scale: Tensor, spatial_scale: Tensor) -> Tensor:
     out = torch.empty_like(x)
-    with _warp.stream_scope(x):
-        _apply(x, channel_scale, spatial_scale, out)
+    _apply(x, channel_scale, spatial_scale, out)
     return out
 
 
@@ -313,14 +308,13 @@ def _cbam_apply_backward_op(
     groups, size = _groups(b, c, hw)
     part = channel_scale.new_empty((b * c, lanes))
     spatial_part = channel_scale.new_empty((b, groups, hw))
-    with _warp.stream_scope(x):
-        _apply(g, channel_scale, spatial_scale, grad_x)
-        _warp.launch(K.APPLY_CHANNEL_GRAD_PARTIALS[wt], (b * c, lanes), [g.view(b * c, hw), x.view(b * c, hw),
-                     spatial_scale.view(b, hw), c, lanes], [part], x)
-        grad_cs = _sum_rows(part, x).view(b, c)
-        _warp.launch(K.APPLY_SPATIAL_GRAD_PARTIALS[wt], (b, groups, hw), [g.view(b, c, hw), x.view(b, c, hw),
-                     channel_scale, size], [spatial_part], x)
-        _warp.launch(K.SUM_GROUPS[wt], (b, hw), [spatial_part], [grad_ss.view(b, hw)], x)
+    _apply(g, channel_scale, spatial_scale, grad_x)
+    _warp.launch(K.APPLY_CHANNEL_GRAD_PARTIALS[wt], (b * c, lanes), [g.view(b * c, hw), x.view(b * c, hw),
+                 spatial_scale.view(b, hw), c, lanes], [part], x)
+    grad_cs = _sum_rows(part, x).view(b, c)
+    _warp.launch(K.APPLY_SPATIAL_GRAD_PARTIALS[wt], (b, groups, hw), [g.view(b, c, hw), x.view(b, c, hw),
+                 channel_scale, size], [spatial_part], x)
+    _warp.launch(K.SUM_GROUPS[wt], (b, hw), [spatial_part], [grad_ss.view(b, hw)], x)
     return grad_x, grad_cs, grad_ss
 
 

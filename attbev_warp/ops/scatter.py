@@ -70,17 +70,16 @@ def _dynamic_scatter_op(
         return out, bounds, argmax
     keys = torch.empty(2 * n, dtype=torch.int32, device=dev)  # 2n: the sort's scratch half
     order = torch.empty(2 * n, dtype=torch.int32, device=dev)
-    with _warp.stream_scope(features):
-        _warp.launch(K.segment_sort_keys, n, [point2voxel, num_voxels], [keys, order], features)
-        _warp.radix_sort_pairs(keys, order, n, num_voxels.bit_length())
-        _warp.launch(K.segment_bounds, n, [keys, n, num_voxels], [bounds], features)
-        _warp.launch(
-            K.SEGMENT_REDUCE[_warp.wp_dtype(features.dtype)],
-            (num_voxels, c),
-            [features, order, bounds, REDUCE_MODES[reduce]],
-            [out, argmax],
-            features,
-        )
+    _warp.launch(K.segment_sort_keys, n, [point2voxel, num_voxels], [keys, order], features)
+    _warp.radix_sort_pairs(keys, order, n, num_voxels.bit_length())
+    _warp.launch(K.segment_bounds, n, [keys, n, num_voxels], [bounds], features)
+    _warp.launch(
+        K.SEGMENT_REDUCE[_warp.wp_dtype(features.dtype)],
+        (num_voxels, c),
+        [features, order, bounds, REDUCE_MODES[reduce]],
+        [out, argmax],
+        features,
+    )
     return out, bounds, argmax
 
 
@@ -102,14 +101,13 @@ def _dynamic_scatter_backward_op(
     grad_features = grad_out.new_zeros((n, c))
     if n == 0 or grad_out.shape[0] == 0:
         return grad_features
-    with _warp.stream_scope(grad_out):
-        _warp.launch(
-            K.SEGMENT_REDUCE_BACKWARD[_warp.wp_dtype(grad_out.dtype)],
-            (n, c),
-            [grad_out, point2voxel, bounds, argmax, REDUCE_MODES[reduce]],
-            [grad_features],
-            grad_out,
-        )
+    _warp.launch(
+        K.SEGMENT_REDUCE_BACKWARD[_warp.wp_dtype(grad_out.dtype)],
+        (n, c),
+        [grad_out, point2voxel, bounds, argmax, REDUCE_MODES[reduce]],
+        [grad_features],
+        grad_out,
+    )
     return grad_features
 
 

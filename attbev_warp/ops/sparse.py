@@ -85,15 +85,13 @@ def _output_sites_op(coords: Tensor, out_shape: List[int], kernel: List[int], st
         cells = dense_batches * math.prod(out_shape)
         flags = torch.zeros(cells, dtype=torch.int32, device=coords.device)
         ranks = torch.empty_like(flags)
-        with _warp.stream_scope(coords):
-            _warp.launch(K.mark_outputs, (n, taps), args, [flags], coords)
-            _warp.scan(flags, ranks, inclusive=True)
-            out = coords.new_empty((int(ranks[-1]), 4))  # host sync: the number of output sites
-            _warp.launch(K.compact_outputs, cells, [flags, ranks, wp.vec3i(out_shape)], [out], coords)
+        _warp.launch(K.mark_outputs, (n, taps), args, [flags], coords)
+        _warp.scan(flags, ranks, inclusive=True)
+        out = coords.new_empty((int(ranks[-1]), 4))  # host sync: the number of output sites
+        _warp.launch(K.compact_outputs, cells, [flags, ranks, wp.vec3i(out_shape)], [out], coords)
         return out
     keys = torch.empty((n, taps), dtype=torch.int64, device=coords.device)
-    with _warp.stream_scope(coords):
-        _warp.launch(K.candidate_outputs, (n, taps), args, [keys], coords)
+    _warp.launch(K.candidate_outputs, (n, taps), args, [keys], coords)
     uniq = unique_keys(keys.view(-1)).keys
     x, y, z = out_shape
     return torch.stack([uniq // (x * y * z), uniq // (y * z) % x, uniq // z % y, uniq % z], dim=1).int()
@@ -128,15 +126,14 @@ def _kernel_map_op(
     values = torch.empty(table.shape[0], dtype=torch.int32, device=dev)
     kmap = torch.empty((taps, m), dtype=torch.int32, device=dev)
     shape = wp.vec3i(in_shape)
-    with _warp.stream_scope(in_coords):
-        _warp.launch(K.insert_sites, n, [in_coords, shape], [table, values], in_coords)
-        _warp.launch(
-            K.query_kernel_map,
-            (taps, m),
-            [out_coords, shape, wp.vec3i(kernel), wp.vec3i(stride), wp.vec3i(padding), table, values],
-            [kmap],
-            in_coords,
-        )
+    _warp.launch(K.insert_sites, n, [in_coords, shape], [table, values], in_coords)
+    _warp.launch(
+        K.query_kernel_map,
+        (taps, m),
+        [out_coords, shape, wp.vec3i(kernel), wp.vec3i(stride), wp.vec3i(padding), table, values],
+        [kmap],
+        in_coords,
+    )
     return kmap
 
 
@@ -346,9 +343,8 @@ def _column_blocks(x: Tensor, index: Tensor):
         stop = min(start + step, rows)
         if units:
             columns = x.new_empty((stop - start, k * x.shape[1]))
-            with _warp.stream_scope(x):
-                _warp.launch(K.gather_columns, (stop - start, k, units), [_unit_rows(x, units), index, start],
-                             [_unit_rows(columns, k * units)], x)
+            _warp.launch(K.gather_columns, (stop - start, k, units), [_unit_rows(x, units), index, start],
+                         [_unit_rows(columns, k * units)], x)
         else:
             taps = index[:, start:stop].T.reshape(-1).long()
             columns = padded.index_select(0, torch.where(taps < 0, x.shape[0], taps))
@@ -378,11 +374,9 @@ def _gather_conv(x: Tensor, weight: Tensor, index: Tensor, bias: Tensor | None =
     out = x.new_empty((index.shape[1], w.shape[2]))
     c4 = w.shape[2] // 4
     # weight rows [K * C, Cout / 4], bias [Cout / 4] and output rows [M_out, Cout / 4] as 4-vectors
-    with _warp.stream_scope(x):
-        _warp.launch(K.GATHER_CONV[_warp.wp_dtype(x.dtype)], (index.shape[1], c4),
-                     [x.contiguous(), _warp.arg(w.view(k * c, c4, 4), 1), _warp.arg(b.view(c4, 4), 1),
-                      index.contiguous()],
-                     [_warp.arg(out.view(out.shape[0], c4, 4), 1)], x)
+    _warp.launch(K.GATHER_CONV[_warp.wp_dtype(x.dtype)], (index.shape[1], c4),
+                 [x.contiguous(), _warp.arg(w.view(k * c, c4, 4), 1), _warp.arg(b.view(c4, 4), 1), index.contiguous()],
+                 [_warp.arg(out.view(out.shape[0], c4, 4), 1)], x)
     return out[:, :cout].contiguous() if pad else out
 
 
@@ -458,8 +452,7 @@ def _groups(counts: List[int]):
 def _sum_pair_rows(products: Tensor, order: Tensor, starts: Tensor) -> Tensor:
     """[M, C] accumulator-dtype sums of each CSR run of products (the Warp kernel ``sum_pair_rows``)."""
     out = products.new_empty((starts.shape[0] - 1, products.shape[1]), dtype=_checks.accumulator_dtype(products.dtype))
-    with _warp.stream_scope(products):
-        _warp.launch(K.SUM_PAIR_ROWS[_warp.wp_dtype(products.dtype)], out.shape, [products, order, starts], [out], products)
+    _warp.launch(K.SUM_PAIR_ROWS[_warp.wp_dtype(products.dtype)], out.shape, [products, order, starts], [out], products)
     return out
 
 
@@ -471,9 +464,8 @@ def _gather_rows(x: Tensor, index: Tensor) -> Tensor:
     if not units:
         return x.index_select(0, index)
     out = x.new_empty((index.shape[0], x.shape[1]))
-    with _warp.stream_scope(x):
-        _warp.launch(K.gather_rows, (index.shape[0], units), [_unit_rows(x, units), index.contiguous()],
-                     [_unit_rows(out, units)], x)
+    _warp.launch(K.gather_rows, (index.shape[0], units), [_unit_rows(x, units), index.contiguous()],
+                 [_unit_rows(out, units)], x)
     return out
 
 

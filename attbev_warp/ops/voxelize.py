@@ -199,27 +199,26 @@ def _voxelize_op(
             torch.empty(0, dtype=torch.int32, device=dev),
         )
     h = _hash_buffers(n, dev)
-    with _warp.stream_scope(points):
-        _warp.launch(
-            K.hash_points,
-            n,
-            [_xyz_float32(points), batch, wp.vec3(g.lo), wp.vec3(g.size), wp.vec3i(g.shape), g.num_cells],
-            list(h),
-            points,
-        )
-        keys, slots, m, end_bit = _distinct_keys(h, batch_size * g.num_cells, points)
-        if ordered:
-            _warp.radix_sort_pairs(keys, slots, m, end_bit)
-        slot_rank = torch.empty_like(h.slot_first)
-        coords = torch.empty((m, 4), dtype=torch.int32, device=dev)
-        _warp.launch(
-            K.NUMBER_VOXELS[_warp.wp_dtype(keys.dtype)],
-            m,
-            [keys, slots, wp.vec3i(g.shape), g.num_cells],
-            [slot_rank, coords],
-            points,
-        )
-        point2voxel, num_points = _rank_items(h, slot_rank, m, points)
+    _warp.launch(
+        K.hash_points,
+        n,
+        [_xyz_float32(points), batch, wp.vec3(g.lo), wp.vec3(g.size), wp.vec3i(g.shape), g.num_cells],
+        list(h),
+        points,
+    )
+    keys, slots, m, end_bit = _distinct_keys(h, batch_size * g.num_cells, points)
+    if ordered:
+        _warp.radix_sort_pairs(keys, slots, m, end_bit)
+    slot_rank = torch.empty_like(h.slot_first)
+    coords = torch.empty((m, 4), dtype=torch.int32, device=dev)
+    _warp.launch(
+        K.NUMBER_VOXELS[_warp.wp_dtype(keys.dtype)],
+        m,
+        [keys, slots, wp.vec3i(g.shape), g.num_cells],
+        [slot_rank, coords],
+        points,
+    )
+    point2voxel, num_points = _rank_items(h, slot_rank, m, points)
     return coords, point2voxel, num_points
 
 
@@ -287,14 +286,13 @@ def _unique_keys_op(keys: Tensor, ordered: bool) -> Tuple[Tensor, Tensor, Tensor
     if n == 0:
         return keys.new_empty(0), keys.new_empty(0), keys.new_empty(0, dtype=torch.int32)
     h = _hash_buffers(n, dev)
-    with _warp.stream_scope(keys):
-        _warp.launch(K.hash_keys, n, [keys], list(h), keys)
-        uniq, slots, m, end_bit = _distinct_keys(h, None, keys)
-        if ordered:
-            _warp.radix_sort_pairs(uniq, slots, m, end_bit)
-        slot_rank = torch.empty_like(h.slot_first)
-        _warp.launch(K.number_slots, m, [slots], [slot_rank], keys)
-        inverse, counts = _rank_items(h, slot_rank, m, keys)
+    _warp.launch(K.hash_keys, n, [keys], list(h), keys)
+    uniq, slots, m, end_bit = _distinct_keys(h, None, keys)
+    if ordered:
+        _warp.radix_sort_pairs(uniq, slots, m, end_bit)
+    slot_rank = torch.empty_like(h.slot_first)
+    _warp.launch(K.number_slots, m, [slots], [slot_rank], keys)
+    inverse, counts = _rank_items(h, slot_rank, m, keys)
     return uniq[:m].to(torch.int64, copy=True), inverse, counts
 
 
@@ -372,24 +370,23 @@ def _hard_voxelize_op(
     segment_start = torch.empty(n, dtype=torch.int32, device=dev)
     first_flag = torch.zeros(n, dtype=torch.int32, device=dev)
     voxel_of_first = torch.empty(n, dtype=torch.int32, device=dev)
-    with _warp.stream_scope(points):
-        _warp.launch(K.hard_point_keys, n, [_xyz_float32(points), wp.vec3(g.lo), wp.vec3(g.size), wp.vec3i(g.shape), dropped_key], [keys, order], points)
-        _warp.radix_sort_pairs(keys, order, n, dropped_key.bit_length())
-        _warp.launch(K.mark_voxel_heads, n, [keys, dropped_key], [heads], points)
-        _warp.scan(heads, segment_id, inclusive=True)
-        _warp.launch(K.mark_first_points, n, [order, heads, segment_id], [segment_start, first_flag], points)
-        _warp.scan(first_flag, voxel_of_first, inclusive=False)
-        m = min(int(segment_id[n - 1]), max_voxels)  # the op's one host sync: M sizes the outputs
-        voxels = torch.zeros((m, max_points, c), dtype=feats.dtype, device=dev)
-        coords = torch.empty((m, 3), dtype=torch.int32, device=dev)
-        num_points = torch.empty(m, dtype=torch.int32, device=dev)
-        _warp.launch(
-            K.FILL_HARD_VOXELS[_warp.wp_dtype(feats.dtype)],
-            n,
-            [feats, keys, order, segment_id, segment_start, voxel_of_first, dropped_key, wp.vec3i(g.shape), n, max_points, max_voxels],
-            [voxels, coords, num_points],
-            points,
-        )
+    _warp.launch(K.hard_point_keys, n, [_xyz_float32(points), wp.vec3(g.lo), wp.vec3(g.size), wp.vec3i(g.shape), dropped_key], [keys, order], points)
+    _warp.radix_sort_pairs(keys, order, n, dropped_key.bit_length())
+    _warp.launch(K.mark_voxel_heads, n, [keys, dropped_key], [heads], points)
+    _warp.scan(heads, segment_id, inclusive=True)
+    _warp.launch(K.mark_first_points, n, [order, heads, segment_id], [segment_start, first_flag], points)
+    _warp.scan(first_flag, voxel_of_first, inclusive=False)
+    m = min(int(segment_id[n - 1]), max_voxels)  # the op's one host sync: M sizes the outputs
+    voxels = torch.zeros((m, max_points, c), dtype=feats.dtype, device=dev)
+    coords = torch.empty((m, 3), dtype=torch.int32, device=dev)
+    num_points = torch.empty(m, dtype=torch.int32, device=dev)
+    _warp.launch(
+        K.FILL_HARD_VOXELS[_warp.wp_dtype(feats.dtype)],
+        n,
+        [feats, keys, order, segment_id, segment_start, voxel_of_first, dropped_key, wp.vec3i(g.shape), n, max_points, max_voxels],
+        [voxels, coords, num_points],
+        points,
+    )
     return voxels.to(points.dtype), coords, num_points
 
 

@@ -170,15 +170,23 @@ def test_inference_folds_batchnorm_into_the_convolutions(device, algorithm):
     assert not torch.allclose(changed, folded)
 
 
-def test_inference_folding_under_autocast():
-    """bfloat16 autocast on CPU: the folded weights are cast once; close to the float32 forward."""
+@pytest.mark.parametrize("algorithm", ["auto", "fused"])
+def test_inference_folding_under_autocast(algorithm):
+    """bfloat16 autocast on CPU: the folded weights are cast once (to bfloat16 for the GEMMs, to float32 for the
+    fused kernel, which multiplies in float32); close to the float32 forward."""
     enc = _small_encoder("cpu").float()
+    for m in enc.modules():
+        if hasattr(m, "algorithm"):
+            m.algorithm = algorithm
     x = random_sparse("cpu", b=2, shape=(16, 16, 41), c=4, density=0.05, seed=3, dtype=torch.float32)
     with torch.no_grad():
         want = enc(x.features, x.indices, 2)
         with torch.autocast("cpu", torch.bfloat16):
             got = enc(x.features, x.indices, 2)
     assert got.dtype == torch.bfloat16
+    weight, bias = enc.conv_input[0]._inference[1]
+    cached = torch.float32 if algorithm == "fused" else torch.bfloat16
+    assert weight.dtype == bias.dtype == cached
     torch.testing.assert_close(got.float(), want, rtol=0.05, atol=0.05 * want.abs().max().item())
 
 

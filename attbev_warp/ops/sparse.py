@@ -274,7 +274,8 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
     Returns:
         [M_out, Cout] in features' dtype (the autocast dtype under autocast; float32 accumulation for
         half types). Differentiable in features, weight and bias. A weight that is a permuted view of a
-        contiguous [K, Cin, Cout] tensor of the compute dtype is read in place (the layers cache theirs so).
+        contiguous [K, Cin, Cout] tensor of the compute dtype (the accumulator dtype for ``fused``: float32
+        for half features) is read in place (the layers cache theirs so).
     """
     _checks.tensor("features", features, ndim=2, dtypes=_checks.FLOAT_DTYPES)
     _checks.tensor("weight", weight, ndim=3, dtypes=_checks.FLOAT_DTYPES, device=features.device)
@@ -292,8 +293,11 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
     algorithm = resolve_algorithm(algorithm, device, weight.shape[2], weight.shape[0])
     if torch.is_autocast_enabled(device):  # a custom op is not cast by autocast: take its dtype here
         features = features.to(torch.get_autocast_dtype(device))
-    features, weight = features.contiguous(), weight.to(features.dtype)
-    bias = None if bias is None else bias.to(features.dtype)
+    # the fused kernel multiplies in the accumulator dtype: its weight and bias go in as such (no cast per call
+    # when the caller caches them so, as the layers do); the GEMMs take them in the features' dtype
+    param_dtype = _checks.accumulator_dtype(features.dtype) if algorithm == "fused" else features.dtype
+    features, weight = features.contiguous(), weight.to(param_dtype)
+    bias = None if bias is None else bias.to(param_dtype)
     if algorithm == "pairs":
         pairs = kernel_pairs(kmap, features.shape[0]) if pairs is None else pairs
         if len(pairs.counts) != kmap.shape[0] or pairs.outputs.shape != pairs.inputs.shape \

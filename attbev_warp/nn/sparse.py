@@ -25,7 +25,6 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-from attbev_warp.ops import _checks
 from attbev_warp.ops import sparse as sparse_ops
 
 BACKENDS = ("attbev", "spconv")
@@ -206,9 +205,7 @@ class _SparseConv(nn.Module):
             weight, bias = self.weight.reshape(self.out_channels, -1, self.in_channels), self.bias
         else:
             dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else x.features.dtype
-            if algorithm == "fused":  # its kernel multiplies in the accumulator dtype (see sparse_conv)
-                dtype = _checks.accumulator_dtype(dtype)
-            weight, bias = self._inference_weight(dtype, bn)
+            weight, bias = self._inference_weight(sparse_ops.weight_dtype(algorithm, dtype), bn)
         out = sparse_ops.sparse_conv(x.features, weight, kmap, algorithm, pairs, bias)
         return SparseTensor(out, out_coords, out_shape, x.batch_size, x.indice_dict, check=False)
 

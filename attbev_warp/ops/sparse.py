@@ -243,6 +243,13 @@ def resolve_algorithm(algorithm: str, device_type: str, in_channels: int, out_ch
     return "pairs"
 
 
+def weight_dtype(algorithm: str, dtype: torch.dtype) -> torch.dtype:
+    """The dtype sparse_conv takes weight and bias in for features of ``dtype`` and a resolved ``algorithm``: the
+    fused kernel multiplies in the accumulator dtype (float32 for half types), the GEMMs in the features' dtype.
+    Callers that cache their weights in it (the layers do) spare a cast per call."""
+    return _checks.accumulator_dtype(dtype) if algorithm == "fused" else dtype
+
+
 def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str = "auto",
                 pairs: KernelPairs | None = None, bias: Tensor | None = None) -> Tensor:
     """Convolve active sites through a kernel map: ``out[j] = bias + sum_k features[kmap[k, j]] @ weight[:, k].T``.
@@ -293,9 +300,7 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
     algorithm = resolve_algorithm(algorithm, device, weight.shape[2], weight.shape[0])
     if torch.is_autocast_enabled(device):  # a custom op is not cast by autocast: take its dtype here
         features = features.to(torch.get_autocast_dtype(device))
-    # the fused kernel multiplies in the accumulator dtype: its weight and bias go in as such (no cast per call
-    # when the caller caches them so, as the layers do); the GEMMs take them in the features' dtype
-    param_dtype = _checks.accumulator_dtype(features.dtype) if algorithm == "fused" else features.dtype
+    param_dtype = weight_dtype(algorithm, features.dtype)
     features, weight = features.contiguous(), weight.to(param_dtype)
     bias = None if bias is None else bias.to(param_dtype)
     if algorithm == "pairs":

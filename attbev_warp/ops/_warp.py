@@ -52,12 +52,12 @@ def _warp_stream(torch_stream: torch.cuda.Stream) -> wp.Stream:
     return wp.stream_from_torch(torch_stream)
 
 
-def torch_stream(t: torch.Tensor) -> wp.Stream | None:
+def _torch_stream(t: torch.Tensor) -> wp.Stream | None:
     """Warp's wrapper of torch's current stream on ``t``'s device (None on CPU)."""
     return _warp_stream(torch.cuda.current_stream(t.device)) if t.is_cuda else None
 
 
-def stream_scope(t: torch.Tensor):
+def _stream_scope(t: torch.Tensor):
     """Context that makes torch's current stream of ``t``'s device Warp's current stream, for the wp.utils
     routines (which take no stream); a no-op on CPU and where Warp already uses that stream.
     """
@@ -158,7 +158,7 @@ def launch(kernel, dim, inputs, outputs, like: torch.Tensor) -> None:
                 cmd.set_param_at_index_from_ctype(i, a)
             else:
                 cmd.set_param_at_index(i, a)
-    cmd.launch(torch_stream(like))
+    cmd.launch(_torch_stream(like))
 
 
 def radix_sort_pairs(keys: torch.Tensor, values: torch.Tensor, count: int, end_bit: int) -> None:
@@ -168,12 +168,12 @@ def radix_sort_pairs(keys: torch.Tensor, values: torch.Tensor, count: int, end_b
     half is scratch); only bits ``[0, end_bit)`` of the non-negative keys are used.
     """
     if count > 1:
-        with stream_scope(keys):
+        with _stream_scope(keys):
             wp.utils.radix_sort_pairs(array(keys), array(values), count, 0, max(end_bit, 1))
 
 
 def scan(values: torch.Tensor, out: torch.Tensor, inclusive: bool) -> None:
     """Prefix sum of a 1-D tensor into ``out`` (same length and dtype)."""
     if values.numel() > 0:
-        with stream_scope(values):
+        with _stream_scope(values):
             wp.utils.array_scan(array(values), array(out), inclusive=inclusive)

@@ -258,9 +258,10 @@ def sum_chunk_partials(
 def column_major_pixel(w: int, rows: int, columns: int) -> int:
     """The w-th pixel of [cameras, rows, columns] pixels taken column by column: (camera, column, row) order.
 
-    The backward kernels walk pixels this way: the rows of a column reach mostly the same cells (one z cell), so
-    consecutive pixels share grad_out rows in cache. On the real rig a block of 8 / 32 pixels reads 17% / 7%
-    distinct rows this way, 83% / 81% row by row (bench/RESULTS.md); the CPU backward runs 1.2x faster.
+    The two-kernel backward (CPU, and CUDA above 128 channels) walks pixels this way: the rows of a column reach
+    mostly the same cells (one z cell), so consecutive pixels share grad_out rows in cache. On the real rig a block
+    of 8 / 32 pixels reads 17% / 7% distinct rows this way, 83% / 81% row by row (bench/RESULTS.md); the CPU
+    backward runs 1.2x faster. The warp backward on CUDA (bev_pool_backward_warp) measured faster in memory order.
     """
     per_camera = rows * columns
     camera = w / per_camera

@@ -31,9 +31,13 @@ def cases(device: torch.device) -> list[Case]:
     points = [sweeps_cloud(10, device)]
 
     def fwd_bwd(fn):
+        """The op's forward and backward: the output gradient is made once and the input gradients are returned
+        (torch.autograd.grad), as when they flow on to the depth net, not accumulated into ``.grad`` (a 41 MB fill
+        and two adds a call that are the harness's, not the op's)."""
+        grad = torch.ones_like(fn().detach())
+
         def run():
-            out = fn()
-            out.backward(torch.ones_like(out))
+            return torch.autograd.grad(fn(), (depth, feats), grad)
         return run
 
     size = "6x118x32x88, C=80, 360^2"

@@ -22,9 +22,8 @@ def _bench_ops(args: argparse.Namespace) -> int:
         print(f"attbev bench ops: unknown family {sorted(unknown)}; known: {sorted(FAMILIES)}", file=sys.stderr)
         return 2
     iters = args.iters or (100 if device.type == "cuda" else 5)
-    rows = []
-    for fam in families:
-        rows += harness.run(FAMILIES[fam](device), device, iters=iters)
+    # one run over every family's cases: all wall timings come before the first profiler session (harness.run)
+    rows = harness.run([case for fam in families for case in FAMILIES[fam](device)], device, iters=iters)
     print(harness.format_table(rows))
     if args.json:
         meta = {

@@ -78,13 +78,13 @@ def time_kernels(fn: Callable[[], Any], device: torch.device, iters: int) -> flo
 
 
 def measure(fn: Callable[[], Any], device: torch.device, iters: int, warmup: int) -> dict[str, float]:
+    """``wall``, and on CUDA ``gpu`` and ``memory``: the metrics taken before any profiler session (see :func:`run`)."""
     for _ in range(warmup):
         fn()
     _sync(device)
     out = {"wall": time_wall(fn, device, iters)}
     if device.type == "cuda":
         out["gpu"] = time_events(fn, iters)
-        out["kernels"] = time_kernels(fn, device, iters)
         out["memory"] = peak_memory(fn, device)
     return out
 
@@ -121,13 +121,24 @@ def steps(fn: Callable[[], Any], device: torch.device, iters: int, warmup: int) 
 
 
 def run(cases: list[Case], device: torch.device, iters: int, warmup: int = 3) -> list[dict]:
-    """Time every case; one row per (case, metric)."""
+    """Time every case; one row per (case, metric).
+
+    The ``kernels`` metric (torch.profiler) comes after every case's wall and event timings: a profiler session
+    leaves the host path slower for the rest of the process (H100, the fp16 sparse encoder: 8.76 / 8.56 ms wall in a
+    fresh process, 9.32 / 9.28 ms after one), which would tax every case measured after the first."""
+    timed = [(measure(c.ours, device, iters, warmup), measure(c.reference, device, iters, warmup) if c.reference else {})
+             for c in cases]
+    if device.type == "cuda":
+        for case, (ours, ref) in zip(cases, timed):
+            ours["kernels"] = time_kernels(case.ours, device, iters)
+            if case.reference:
+                ref["kernels"] = time_kernels(case.reference, device, iters)
     rows = []
-    for case in cases:
-        ours = measure(case.ours, device, iters, warmup)
-        ref = measure(case.reference, device, iters, warmup) if case.reference else {}
-        for metric, value in ours.items():
-            r = ref.get(metric)
+    for case, (ours, ref) in zip(cases, timed):
+        for metric in UNITS:
+            if metric not in ours:
+                continue
+            value, r = ours[metric], ref.get(metric)
             rows.append(
                 {
                     "op": case.op,

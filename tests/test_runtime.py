@@ -106,6 +106,29 @@ def test_cli_bench_camera_family_runs_every_case(tmp_path):
     assert all(r["ours"] > 0 and (r["reference"] is None or r["reference"] > 0) for r in rows)
 
 
+def test_bench_harness_takes_every_wall_timing_before_the_first_profiler_session(monkeypatch):
+    """A torch.profiler session slows the host path for the rest of the process (H100: the fp16 encoder 8.7 ->
+    9.3 ms wall), so harness.run profiles only after every case's wall and event timings (the CUDA calls faked)."""
+    from attbev_warp.bench import harness
+
+    log = []
+    monkeypatch.setattr(harness, "_sync", lambda device: None)
+    monkeypatch.setattr(harness, "time_wall", lambda fn, device, iters: log.append(("wall", fn())) or 10.0 * fn())
+    monkeypatch.setattr(harness, "time_events", lambda fn, iters: log.append(("gpu", fn())) or 20.0 * fn())
+    monkeypatch.setattr(harness, "time_kernels", lambda fn, device, iters: log.append(("kernels", fn())) or 30.0 * fn())
+    monkeypatch.setattr(harness, "peak_memory", lambda fn, device: 1.0)
+    cases = [harness.Case("a", "s", lambda: 1, lambda: 2), harness.Case("b", "s", lambda: 3, None)]
+    rows = harness.run(cases, torch.device("cuda"), iters=2, warmup=0)
+    kinds = [k for k, _ in log]
+    assert kinds.index("kernels") == len(kinds) - kinds[::-1].index("gpu")  # every wall / gpu entry comes first
+    assert sorted(v for k, v in log if k == "kernels") == [1, 2, 3]
+    got = {(r["op"], r["metric"]): (r["ours"], r["reference"]) for r in rows}
+    assert got == {("a", "wall"): (10, 20), ("a", "gpu"): (20, 40), ("a", "kernels"): (30, 60), ("a", "memory"): (1, 1),
+                   ("b", "wall"): (30, None), ("b", "gpu"): (60, None), ("b", "kernels"): (90, None),
+                   ("b", "memory"): (1, None)}
+    assert [r["metric"] for r in rows[:4]] == ["wall", "gpu", "kernels", "memory"]
+
+
 def test_cli_rejects_unknown_family(capsys):
     assert cli.main(["bench", "ops", "--family", "nope"]) == 2
     assert "unknown family" in capsys.readouterr().err

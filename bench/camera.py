@@ -30,12 +30,13 @@ def cases(device: torch.device) -> list[Case]:
     feats = torch.rand((1, 6, C, 32, 88), generator=gen, device=device).requires_grad_(True)
     points = [sweeps_cloud(10, device)]
 
-    def fwd_bwd(fn):
-        """The op's forward and backward: the output gradient is made once and the input gradients are returned
-        (torch.autograd.grad), as when they flow on to the depth net, not accumulated into ``.grad`` (a 41 MB fill
-        and two adds a call that are the harness's, not the op's)."""
-        grad = torch.ones_like(fn().detach())
+    _, gz, gx, gy = plan.bev_shape
+    grad = torch.ones((1, gz * C, gx, gy), device=device)  # the BEV output's gradient, made once for every call
 
+    def fwd_bwd(fn):
+        """The op's forward and backward: the input gradients are returned (torch.autograd.grad), as when they flow
+        on to the depth net, not accumulated into ``.grad`` (a 41 MB fill and two adds a call that are the
+        harness's, not the op's)."""
         def run():
             return torch.autograd.grad(fn(), (depth, feats), grad)
         return run
@@ -43,7 +44,6 @@ def cases(device: torch.device) -> list[Case]:
     size = "6x118x32x88, C=80, 360^2"
     depth_h, feats_h = depth.detach().half(), feats.detach().half()
     feats_cl = feats.detach().permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
-    _, gz, gx, gy = plan.bev_shape
     plane_major = [plan.ranks_depth, plan.ranks_feat, plan.pool, plan.pixel_groups, list(plan.bev_shape), gx * gy]
     return [
         # The (c, x, y)-plane writes of the earlier layout against the cell-major (channels_last) rows of now.

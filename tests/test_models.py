@@ -168,6 +168,38 @@ def test_tiny_detector_trains_under_autocast(device):
     assert len(grads) > 100 and all(torch.isfinite(g).all() for g in grads)
 
 
+def test_tiny_detector_gradients_are_the_same_through_the_dispatcher():
+    """A training step's gradients are bit-identical whether the Warp ops record their autograd formulas directly
+    (plain eager: _mode.call's autograd.Function) or through the custom ops' autograd kernels (the dispatcher's
+    path, which a profiler session forces: it has to see the ops)."""
+    model = build_model("attbev-tiny").train()
+    batch = sample.sample_batch(model.cfg.image_size)
+
+    def grads():
+        model.zero_grad()
+        torch.manual_seed(0)
+        loss = sum(v.float().mean() for v in model(batch).values() if v.is_floating_point())
+        seen, todo = set(), [loss.grad_fn]
+        while todo:  # the graph's nodes
+            node = todo.pop()
+            if node is not None and node not in seen:
+                seen.add(node)
+                todo += [n for n, _ in node.next_functions]
+        nodes = {type(n).__name__ for n in seen}
+        loss.backward()
+        return [p.grad.clone() for p in model.parameters() if p.grad is not None], nodes
+
+    direct, nodes = grads()
+    assert {"attbev_bev_pool_directBackward", "attbev_cbam_apply_directBackward"} <= nodes, nodes
+    with torch.profiler.profile() as prof:
+        dispatched, nodes = grads()
+    assert "GeneratedBackwardFor_attbev_bev_pool_defaultBackward" in nodes and not any("direct" in n for n in nodes)
+    ops = {e.name for e in prof.events() if e.name.startswith("attbev::")}
+    assert {"attbev::bev_pool_backward", "attbev::channel_pool_backward", "attbev::cbam_apply_backward"} <= ops, ops
+    assert ops & {"attbev::sparse_conv", "attbev::sparse_conv_pairs"}, ops  # the encoder's algorithm on this device
+    assert len(direct) == len(dispatched) > 100 and all(torch.equal(a, b) for a, b in zip(direct, dispatched))
+
+
 @requires_cuda
 def test_full_attbev_predicts_on_cuda():
     """The full-size AttBEV preset runs the bundled frame end to end on the GPU (random weights)."""

@@ -252,13 +252,16 @@ def test_cuda_kernels_load_whole_vectors():
 
 
 @ops._mode.custom_op("attbev_test::scaled")
-def _scaled(x: torch.Tensor, factor: float) -> torch.Tensor:
+def _scaled(x: torch.Tensor, factor: float = 2.0) -> torch.Tensor:
     return x * factor
 
 
+def _scaled_setup(ctx, inputs, output):
+    ctx.factor, ctx.inputs = inputs[1], len(inputs)
+
+
 _scaled.register_fake(lambda x, factor: torch.empty_like(x))
-_scaled.register_autograd(lambda ctx, grad: (grad * ctx.factor, None),
-                          setup_context=lambda ctx, inputs, output: setattr(ctx, "factor", inputs[1]))
+ops._mode.register_autograd(_scaled, lambda ctx, grad: (grad * ctx.factor, None), _scaled_setup)
 
 
 def _eager_calls(fn):
@@ -273,8 +276,9 @@ def _eager_calls(fn):
 
 
 def test_call_skips_the_dispatcher_only_in_plain_eager():
-    """``_mode.call`` runs the op's function directly in plain eager mode, and the custom op wherever torch has to see
-    it: a gradient needed, torch.compile, fake tensors, the profiler."""
+    """``_mode.call`` runs the op's function directly in plain eager mode (with a gradient needed: inside the op's
+    autograd formula as an autograd.Function), and the custom op wherever torch has to see it: torch.compile,
+    fake tensors, the profiler."""
     from torch._subclasses.fake_tensor import FakeTensorMode
 
     from attbev_warp.ops import _mode
@@ -286,9 +290,15 @@ def test_call_skips_the_dispatcher_only_in_plain_eager():
     with torch.no_grad():
         assert _eager_calls(lambda: run(leaf))[0] == 1  # no graph to record
     n, out = _eager_calls(lambda: run(leaf))
-    assert n == 0 and out.grad_fn is not None
+    assert n == 1 and type(out.grad_fn).__name__ == "attbev_test_scaled_directBackward"
     out.sum().backward()
     assert torch.equal(leaf.grad, torch.full((4,), 3.0))
+    with torch.profiler.profile():  # the op's own autograd kernel: the same gradient
+        n, out = _eager_calls(lambda: run(leaf))
+        assert n == 0 and "GeneratedBackwardFor" in type(out.grad_fn).__name__
+        assert torch.equal(torch.autograd.grad(out.sum(), leaf)[0], torch.full((4,), 3.0))
+    out = _mode.call(_scaled, leaf)  # factor left to its default: setup_context gets it filled in, as from the op
+    assert out.grad_fn.inputs == 2 and torch.equal(torch.autograd.grad(out.sum(), leaf)[0], torch.full((4,), 2.0))
     with torch.profiler.profile() as prof:
         assert _eager_calls(lambda: run(x))[0] == 0
     assert any(e.name == "attbev_test::scaled" for e in prof.events())

@@ -595,12 +595,12 @@ def _bev_pool_setup(ctx, inputs, output):
 def _bev_pool_backward(ctx, grad_out):
     depth, feats, *pixel_groups = ctx.saved_tensors
     acc = _checks.accumulator_dtype(depth.dtype)  # the backward kernels run in float32 for half types
-    grad_depth, grad_feats = torch.ops.attbev.bev_pool_backward(grad_out.to(acc), depth.to(acc), feats.to(acc),
-                                                                *pixel_groups, ctx.out_inner)
+    grad_depth, grad_feats = _mode.call(_bev_pool_backward_op, grad_out.to(acc), depth.to(acc), feats.to(acc),
+                                        *pixel_groups, ctx.out_inner)
     return (grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)) + (None,) * 16  # none for the plan
 
 
-_bev_pool_op.register_autograd(_bev_pool_backward, setup_context=_bev_pool_setup)
+_mode.register_autograd(_bev_pool_op, _bev_pool_backward, _bev_pool_setup)
 
 
 def bev_pool_reference(

@@ -137,10 +137,10 @@ def _channel_pool_setup(ctx, inputs, output):
 def _channel_pool_backward(ctx, grad_avg, grad_max, _grad_arg):
     (arg,) = ctx.saved_tensors
     b, c, h, w = ctx.shape
-    return torch.ops.attbev.channel_pool_backward(grad_avg, grad_max, arg, h * w).view(b, c, h, w)
+    return _mode.call(_channel_pool_backward_op, grad_avg, grad_max, arg, h * w).view(b, c, h, w)
 
 
-_channel_pool_op.register_autograd(_channel_pool_backward, setup_context=_channel_pool_setup)
+_mode.register_autograd(_channel_pool_op, _channel_pool_backward, _channel_pool_setup)
 
 
 def channel_pool_reference(x: Tensor) -> ChannelPool:
@@ -234,11 +234,11 @@ def _spatial_pool_setup(ctx, inputs, output):
 
 def _spatial_pool_backward(ctx, grad_out, _grad_arg):
     x, channel_scale, arg = ctx.saved_tensors
-    grad_x, grad_scale = torch.ops.attbev.spatial_pool_backward(grad_out, x, channel_scale, arg)
+    grad_x, grad_scale = _mode.call(_spatial_pool_backward_op, grad_out, x, channel_scale, arg)
     return grad_x, grad_scale if ctx.has_scale else None
 
 
-_spatial_pool_op.register_autograd(_spatial_pool_backward, setup_context=_spatial_pool_setup)
+_mode.register_autograd(_spatial_pool_op, _spatial_pool_backward, _spatial_pool_setup)
 
 
 def spatial_pool_reference(x: Tensor, channel_scale: Optional[Tensor] = None) -> Tensor:
@@ -328,10 +328,10 @@ def _cbam_apply_setup(ctx, inputs, output):
 
 
 def _cbam_apply_backward(ctx, grad_y):
-    return torch.ops.attbev.cbam_apply_backward(grad_y, *ctx.saved_tensors)
+    return _mode.call(_cbam_apply_backward_op, grad_y, *ctx.saved_tensors)
 
 
-_cbam_apply_op.register_autograd(_cbam_apply_backward, setup_context=_cbam_apply_setup)
+_mode.register_autograd(_cbam_apply_op, _cbam_apply_backward, _cbam_apply_setup)
 
 
 def cbam_apply_reference(x: Tensor, channel_scale: Tensor, spatial_scale: Tensor) -> Tensor:

@@ -125,11 +125,11 @@ def _setup_context(ctx, inputs, output):
 
 def _backward(ctx, grad_out, _grad_bounds, _grad_argmax):
     point2voxel, bounds, argmax = ctx.saved_tensors
-    grad = torch.ops.attbev.dynamic_scatter_backward(grad_out, point2voxel, bounds, argmax, ctx.reduce)
+    grad = _mode.call(_dynamic_scatter_backward_op, grad_out, point2voxel, bounds, argmax, ctx.reduce)
     return grad, None, None, None
 
 
-_dynamic_scatter_op.register_autograd(_backward, setup_context=_setup_context)
+_mode.register_autograd(_dynamic_scatter_op, _backward, _setup_context)
 
 
 def dynamic_scatter_reference(features: Tensor, point2voxel: Tensor, num_voxels: int, reduce: str = "mean") -> Tensor:

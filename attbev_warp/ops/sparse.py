@@ -426,8 +426,8 @@ def _sparse_conv_backward(ctx, grad_out):
     grad_out = grad_out.to(features.dtype).contiguous()
     # d features: the transposed map gathers output gradients per input (no scatter-add).
     tmap = transpose_kernel_map(kmap, features.shape[0])
-    grad_features = torch.ops.attbev.sparse_conv(grad_out, weight.permute(2, 1, 0), tmap, ctx.algorithm, None)
-    grad_weight = torch.ops.attbev.sparse_conv_weight_grad(features, grad_out, kmap)
+    grad_features = _mode.call(_sparse_conv_op, grad_out, weight.permute(2, 1, 0), tmap, ctx.algorithm, None)
+    grad_weight = _mode.call(_weight_grad_op, features, grad_out, kmap)
     grad_bias = None if ctx.bias_dtype is None else grad_out.sum(0, dtype=torch.float32).to(ctx.bias_dtype)
     return grad_features, grad_weight.to(weight.dtype), None, None, grad_bias
 
@@ -447,7 +447,7 @@ def _(features, grad_out, kmap):
     return features.new_empty((grad_out.shape[1], kmap.shape[0], features.shape[1]))
 
 
-_sparse_conv_op.register_autograd(_sparse_conv_backward, setup_context=_sparse_conv_setup)
+_mode.register_autograd(_sparse_conv_op, _sparse_conv_backward, _sparse_conv_setup)
 
 
 def _groups(counts: List[int]):
@@ -529,10 +529,10 @@ def _pairs_backward(ctx, grad_out):
     grad_out = grad_out.to(features.dtype).contiguous()
     # The same pairs the other way (through the op, so traced graphs stay opaque to the Warp launches):
     # d features[i] = sum over the pairs (o, i) of offset k of grad_out[o] @ weight[:, k], in offset order.
-    grad_features = torch.ops.attbev.sparse_conv_pairs(grad_out, weight.transpose(0, 2), inputs, outputs, ctx.counts,
-                                                       by_input, input_starts, None, None)
+    grad_features = _mode.call(_sparse_conv_pairs_op, grad_out, weight.transpose(0, 2), inputs, outputs, ctx.counts,
+                               by_input, input_starts, None, None)
     grad_weight = torch.stack([grad_out[outputs[i:j]].T @ features[inputs[i:j]] for _, i, j in _groups(ctx.counts)], 1)
     return grad_features, grad_weight.to(weight.dtype), None, None, None, None, None, None, None
 
 
-_sparse_conv_pairs_op.register_autograd(_pairs_backward, setup_context=_pairs_setup)
+_mode.register_autograd(_sparse_conv_pairs_op, _pairs_backward, _pairs_setup)

@@ -32,8 +32,11 @@ def cases(device: torch.device) -> list[Case]:
 
     _, gz, gx, gy = plan.bev_shape
     grad = torch.ones((1, gz * C, gx, gy), device=device)  # the BEV output's gradient, made once for every call
+    # ... in the storage of the output it belongs to (as a conv's backward hands it over): bev_pool's is
+    # channels_last, the reference's NCHW; a gradient in the other storage costs the op a 41 MB transposing copy
+    grad_cl = grad.contiguous(memory_format=torch.channels_last)
 
-    def fwd_bwd(fn):
+    def fwd_bwd(fn, grad):
         """The op's forward and backward: the input gradients are returned (torch.autograd.grad), as when they flow
         on to the depth net, not accumulated into ``.grad`` (a 41 MB fill and two adds a call that are the
         harness's, not the op's)."""
@@ -61,8 +64,8 @@ def cases(device: torch.device) -> list[Case]:
         # Under autocast the depth net hands over half tensors: read as they are (half the bytes), summed in float32.
         Case("bev_pool fwd fp16 inputs (vs fp32)", size, lambda: camera.bev_pool(depth_h, feats_h, plan),
              lambda: camera.bev_pool(depth.detach(), feats.detach(), plan)),
-        Case("bev_pool fwd+bwd", size, fwd_bwd(lambda: camera.bev_pool(depth, feats, plan)),
-             fwd_bwd(lambda: camera.bev_pool_reference(depth, feats, geometry))),
+        Case("bev_pool fwd+bwd", size, fwd_bwd(lambda: camera.bev_pool(depth, feats, plan), grad_cl),
+             fwd_bwd(lambda: camera.bev_pool_reference(depth, feats, geometry), grad)),
         Case("points_to_depth", f"{points[0].shape[0] // 1000}k pts x 6 cams",
              lambda: camera.points_to_depth(points, rig["lidar2image"], rig["img_aug"], rig["lidar_aug"]),
              lambda: camera.points_to_depth_reference(points, rig["lidar2image"], rig["img_aug"], rig["lidar_aug"])),

@@ -25,6 +25,43 @@ wp.set_module_options({"enable_backward": False})
 DROPPED = wp.constant(-1)
 
 
+@wp.func
+def rotation(m: wp.mat44) -> wp.mat33:
+    return wp.mat33(m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2], m[2, 0], m[2, 1], m[2, 2])
+
+
+@wp.func
+def translation(m: wp.mat44) -> wp.vec3:
+    return wp.vec3(m[0, 3], m[1, 3], m[2, 3])
+
+
+@wp.kernel
+def rig_transforms(
+    cam2lidar: wp.array[wp.mat44],
+    intrinsics: wp.array[wp.mat33],
+    img_aug: wp.array[wp.mat44],
+    lidar_aug: wp.array[wp.mat44],
+    cams_per_sample: int,
+    # outputs
+    undo_img_rot: wp.array[wp.mat33],
+    img_trans: wp.array[wp.vec3],
+    to_lidar_rot: wp.array[wp.mat33],
+    to_lidar_trans: wp.array[wp.vec3],
+):
+    """Per camera, what frustum_points applies: the inverse image-augmentation rotation and its translation, and
+    to_lidar = lidar_aug * cam2lidar * K^-1 (BEVFusion's get_geometry chain, combined). A kernel rather than torch
+    matrix ops: one launch, and no wait for the device (torch.inverse on CUDA checks for singular input on the host).
+    """
+    cam = wp.tid()
+    img = img_aug[cam]
+    c2l = cam2lidar[cam]
+    aug = lidar_aug[cam / cams_per_sample]
+    undo_img_rot[cam] = wp.inverse(rotation(img))
+    img_trans[cam] = translation(img)
+    to_lidar_rot[cam] = rotation(aug) @ (rotation(c2l) @ wp.inverse(intrinsics[cam]))
+    to_lidar_trans[cam] = rotation(aug) @ translation(c2l) + translation(aug)
+
+
 @wp.kernel
 def frustum_points(
     us: wp.array[float],
@@ -39,7 +76,7 @@ def frustum_points(
 ):
     """geometry[cam, d, v * fW + u] = the frustum point (u, v, d) of camera cam in the LiDAR frame.
 
-    Per camera: undo the image augmentation (translation, then the inverse of its
+    Per camera (rig_transforms): undo the image augmentation (translation, then the inverse of its
     rotation), scale (u, v) by depth, then apply to_lidar = lidar_aug * cam2lidar * K^-1.
     """
     cam, d, hw = wp.tid()

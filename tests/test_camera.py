@@ -308,7 +308,7 @@ def test_real_frame_depth_map_and_gt_centres(device):
 
 def test_opcheck(device):
     rig = [t.float().to(device) for t in random_rig(1, 2)]
-    args = camera._frustum_transforms(*rig)
+    args = camera._rig_matrices(*rig)
     us, vs, ds = camera.frustum_values(SMALL["image_size"], SMALL["feature_size"], SMALL["dbound"], device)
     torch.library.opcheck(torch.ops.attbev.frustum_geometry, (us, vs, ds, *args))
     geometry = camera.frustum_geometry(*rig, **SMALL)
@@ -368,4 +368,4 @@ def test_view_transform_ops_under_autocast(device):
         assert torch.equal(camera.points_to_depth(points, lidar2image, rig[2], rig[3], (32, 64)), depth)
     with pytest.raises(TypeError, match="must be float32"):
         camera._frustum_geometry_op(*camera.frustum_values(SMALL["image_size"], SMALL["feature_size"], SMALL["dbound"], device),
-                                    *(t.half() for t in camera._frustum_transforms(*rig)))
+                                    *(t.half() for t in camera._rig_matrices(*rig)))

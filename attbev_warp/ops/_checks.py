@@ -21,11 +21,6 @@ def accumulator_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
-def full_precision(like: torch.Tensor):
-    """A context without autocast on like's device: the matrix math that feeds kernels stays float32."""
-    return torch.autocast(like.device.type, enabled=False)
-
-
 def tensor(name: str, t, ndim: int | None = None, dtypes=None, device: torch.device | None = None) -> None:
     if not isinstance(t, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")

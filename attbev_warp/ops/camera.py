@@ -19,6 +19,7 @@ point up to one cell *below* the lower bound lands in cell 0; pass
 
 from __future__ import annotations
 
+import functools
 from typing import List, NamedTuple, Sequence, Tuple
 
 import torch
@@ -76,11 +77,10 @@ def frustum_geometry(
     if _mode.reference():
         return frustum_geometry_reference(cam2lidar, camera_intrinsics, img_aug, lidar_aug, image_size, feature_size, dbound)
     b, n = _check_rig(cam2lidar, camera_intrinsics, img_aug, lidar_aug)
-    us, vs, ds = frustum_values(image_size, feature_size, dbound, cam2lidar.device)
-    undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans = _frustum_transforms(
-        cam2lidar, camera_intrinsics, img_aug, lidar_aug
-    )
-    geometry = _mode.call(_frustum_geometry_op, us, vs, ds, undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans)
+    # compiled code makes the axes in its graph (Dynamo would trace through the cache and warn that it does)
+    axes = frustum_values if torch.compiler.is_compiling() else _frustum_axes
+    us, vs, ds = axes(tuple(image_size), tuple(feature_size), tuple(dbound), cam2lidar.device)
+    geometry = _mode.call(_frustum_geometry_op, us, vs, ds, *_rig_matrices(cam2lidar, camera_intrinsics, img_aug, lidar_aug))
     return geometry.view(b, n, ds.shape[0], vs.shape[0], us.shape[0], 3)
 
 
@@ -100,43 +100,44 @@ def _check_rig(cam2lidar, camera_intrinsics, img_aug, lidar_aug) -> tuple[int, i
     return b, n
 
 
-def _frustum_transforms(cam2lidar, camera_intrinsics, img_aug, lidar_aug):
-    """Per camera, flattened to B*N: inverse image rotation, image translation, and the rotation and
-    translation of lidar_aug * cam2lidar * K^-1 (BEVFusion's get_geometry chain, combined)."""
+@functools.lru_cache(maxsize=8)
+def _frustum_axes(image_size, feature_size, dbound, device) -> tuple[Tensor, Tensor, Tensor]:
+    """frustum_values, made once per configuration and device (three tensor creations a call otherwise)."""
+    return frustum_values(image_size, feature_size, dbound, device)
+
+
+def _rig_matrices(cam2lidar, camera_intrinsics, img_aug, lidar_aug) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The rig as the kernel reads it: float32 (BEVFusion runs the view transform in float32), contiguous,
+    cameras flattened: cam2lidar / img_aug [B*N, 4, 4], K [B*N, 3, 3], lidar_aug [B, 4, 4]."""
     b, n = cam2lidar.shape[:2]
-    f = lambda t: t.float()  # noqa: E731 - BEVFusion runs the view transform in float32
-    # Under autocast a matmul would come out in half precision: the kernels read float32 matrices.
-    with _checks.full_precision(cam2lidar):
-        aug_rot = f(lidar_aug[:, None, :3, :3]).expand(b, n, 3, 3)
-        aug_trans = f(lidar_aug[:, None, :3, 3]).expand(b, n, 3)
-        combine = f(cam2lidar[..., :3, :3]) @ torch.inverse(f(camera_intrinsics[..., :3, :3]))
-        to_lidar_rot = aug_rot @ combine
-        to_lidar_trans = (aug_rot @ f(cam2lidar[..., :3, 3, None]))[..., 0] + aug_trans
-        undo_img_rot = torch.inverse(f(img_aug[..., :3, :3]))
-        img_trans = f(img_aug[..., :3, 3])
-    return tuple(t.reshape(b * n, *t.shape[2:]).contiguous() for t in (undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans))
+    f = lambda t, *shape: t.float().reshape(*shape).contiguous()  # noqa: E731 - no copy where already so
+    return (f(cam2lidar, b * n, 4, 4), f(camera_intrinsics[..., :3, :3], b * n, 3, 3), f(img_aug, b * n, 4, 4),
+            f(lidar_aug, b, 4, 4))
 
 
 @_mode.custom_op("attbev::frustum_geometry")
 def _frustum_geometry_op(
-    us: Tensor, vs: Tensor, ds: Tensor, undo_img_rot: Tensor, img_trans: Tensor, to_lidar_rot: Tensor, to_lidar_trans: Tensor
+    us: Tensor, vs: Tensor, ds: Tensor, cam2lidar: Tensor, intrinsics: Tensor, img_aug: Tensor, lidar_aug: Tensor
 ) -> Tensor:
-    cams, depth_bins, pixels = undo_img_rot.shape[0], ds.shape[0], vs.shape[0] * us.shape[0]
-    geometry = us.new_empty((cams, depth_bins, pixels, 3))
+    """float32 [B*N, D, fH*fW, 3] from the frustum axes and :func:`_rig_matrices`."""
+    cams, depth_bins, pixels = cam2lidar.shape[0], ds.shape[0], vs.shape[0] * us.shape[0]
+    rot = cam2lidar.new_empty((2, cams, 3, 3))  # per camera: the inverse image-aug rotation, the to-LiDAR rotation
+    trans = cam2lidar.new_empty((2, cams, 3))  # the image-aug translation, the to-LiDAR translation
+    transforms = [_warp.arg(rot[0], 2), _warp.arg(trans[0], 1), _warp.arg(rot[1], 2), _warp.arg(trans[1], 1)]
     _warp.launch(
-        K.frustum_points,
-        (cams, depth_bins, pixels),
-        [us, vs, ds, _warp.arg(undo_img_rot, 2), _warp.arg(img_trans, 1), _warp.arg(to_lidar_rot, 2),
-         _warp.arg(to_lidar_trans, 1)],
-        [geometry],
-        us,
+        K.rig_transforms, cams,
+        [_warp.arg(cam2lidar, 2), _warp.arg(intrinsics, 2), _warp.arg(img_aug, 2), _warp.arg(lidar_aug, 2),
+         cams // max(lidar_aug.shape[0], 1)],
+        transforms, us,
     )
+    geometry = us.new_empty((cams, depth_bins, pixels, 3))
+    _warp.launch(K.frustum_points, (cams, depth_bins, pixels), [us, vs, ds, *transforms], [geometry], us)
     return geometry
 
 
 @_frustum_geometry_op.register_fake
-def _(us, vs, ds, undo_img_rot, img_trans, to_lidar_rot, to_lidar_trans):
-    return us.new_empty((undo_img_rot.shape[0], ds.shape[0], vs.shape[0] * us.shape[0], 3))
+def _(us, vs, ds, cam2lidar, intrinsics, img_aug, lidar_aug):
+    return us.new_empty((cam2lidar.shape[0], ds.shape[0], vs.shape[0] * us.shape[0], 3))
 
 
 def frustum_geometry_reference(

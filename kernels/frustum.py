@@ -198,6 +198,89 @@ def run_bounds(
         run_end[r] = tid + 1
 
 
+@wp.kernel
+def ray_keys(
+    ranks_depth: wp.array[wp.int32],
+    depth_bins: int,
+    rows: int,
+    columns: int,
+    # outputs
+    keys: wp.array[wp.int32],
+):
+    """(camera, column, depth bin) of a flat depth index [B*N, D, fH, fW], as one sortable key."""
+    tid = wp.tid()
+    q = ranks_depth[tid]
+    camera_bin = q / (rows * columns)
+    column = (q % (rows * columns)) % columns
+    keys[tid] = ((camera_bin / depth_bins) * columns + column) * depth_bins + camera_bin % depth_bins
+
+
+@wp.func
+def chunks_of(length: int, chunk: int) -> int:
+    return (length + chunk - 1) / chunk
+
+
+@wp.kernel
+def count_chunks(
+    lengths: wp.array[wp.int32],
+    by: wp.array[wp.int32],
+    chunk: int,
+    # outputs
+    counts: wp.array2d[wp.int32],
+):
+    """Per run r: counts[0, r] its chunks, counts[1, r] its slots (its chunks if it has several, else 0),
+    counts[2, r] whether it has several; counts[3, r] the chunks of run by[r] (the r-th in chunk order)."""
+    r = wp.tid()
+    n = chunks_of(lengths[r], chunk)
+    several = 0
+    if n > 1:
+        several = 1
+    counts[0, r] = n
+    counts[1, r] = n * several
+    counts[2, r] = several
+    counts[3, r] = chunks_of(lengths[by[r]], chunk)
+
+
+@wp.kernel
+def lay_chunks(
+    starts: wp.array[wp.int32],
+    lengths: wp.array[wp.int32],
+    dests: wp.array[wp.int32],
+    by: wp.array[wp.int32],
+    counts: wp.array2d[wp.int32],
+    ends: wp.array2d[wp.int32],
+    chunk: int,
+    # outputs
+    chunk_start: wp.array[wp.int32],
+    chunk_length: wp.array[wp.int32],
+    chunk_dest: wp.array[wp.int32],
+    run_slot: wp.array[wp.int32],
+    run_slots: wp.array[wp.int32],
+    run_dest: wp.array[wp.int32],
+):
+    """The chunks of the s-th run in chunk order (run r = by[s]), from count_chunks' counts and their inclusive
+    scans (ends): placed after the chunks of the runs before it in that order; its slots (a run of several
+    chunks) numbered after those of the runs before it in run order, as is its entry in run_slot/slots/dest."""
+    s = wp.tid()
+    r = by[s]
+    n = counts[0, r]
+    first = ends[3, s] - n
+    slot = ends[1, r] - counts[1, r]
+    for i in range(n):
+        offset = i * chunk
+        chunk_start[first + i] = starts[r] + offset
+        chunk_length[first + i] = wp.min(lengths[r] - offset, chunk)
+        if n > 1:
+            chunk_dest[first + i] = -1 - (slot + i)
+        else:
+            chunk_dest[first + i] = dests[r]
+    if n > 1:
+        m = ends[2, r] - 1
+        run_slot[m] = slot
+        run_slots[m] = n
+        run_dest[m] = dests[r]
+
+
 @wp.func
 def split_offset(index: int, inner: int, channels: int) -> int:
     """Flat offset of channel 0 of item index in a [outer, channels, inner] layout."""

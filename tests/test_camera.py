@@ -85,7 +85,7 @@ def test_ray_order_is_camera_column_depth_bin():
     shape = (2, 2, 3, 2, 4)  # B, N, D, fH, fW
     bn, d, _, w = torch.meshgrid(*(torch.arange(k) for k in (4, 3, 2, 4)), indexing="ij")
     want = ((bn * 4 + w) * 3 + d).reshape(-1)
-    assert torch.equal(camera.ray_order(torch.arange(math.prod(shape)), shape), want)
+    assert camera.ray_order(torch.arange(math.prod(shape)), shape).tolist() == want.tolist()
 
 
 @pytest.mark.parametrize("exact", [False, True])

@@ -201,46 +201,33 @@ def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int, destina
     (int [R]), the runs' chunks come in ascending order of it (stable) rather than in the runs' order: what the
     threads of a block sum then shares inputs in the L1 cache (see :func:`bev_pool_plan`).
 
-    Torch ops on the runs' device; one host sync reads the numbers of chunks and of slots.
+    Two Warp launches and a few torch ops on the runs' device; one host sync reads the numbers of chunks and of
+    slots.
     """
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
-    dev = starts.device
-    i32 = dict(dtype=torch.int32, device=dev)
-    starts, lengths, dests = (t.to(torch.int32) for t in (starts, lengths, dests))
-    n = (lengths + (chunk - 1)) // chunk
-    first = torch.cumsum(n, 0, dtype=torch.int32) - n
+    i32 = dict(dtype=torch.int32, device=starts.device)
+    starts, lengths, dests = (t.to(torch.int32).contiguous() for t in (starts, lengths, dests))
+    runs = starts.shape[0]
+    # a run's chunks stay together and in order: sorting the runs sorts the chunks (stably) by their run's order
+    by = (torch.arange(runs, **i32) if order is None else torch.sort(order, stable=True).indices.to(torch.int32))
+    counts = torch.empty((4, runs), **i32)
+    _warp.launch(K.count_chunks, runs, [lengths, by, chunk], [counts], starts)
+    ends = torch.cumsum(counts, 1, dtype=torch.int32)
     # one host sync: the numbers of chunks, of slots (the chunks of runs of several) and of runs of several
-    several = n > 1
-    total, slots, runs = (torch.stack([n.sum(), torch.where(several, n, 0).sum(), several.sum()]).tolist()
-                          if n.numel() else (0, 0, 0))
-    run = torch.repeat_interleave(torch.arange(n.numel(), device=dev), n.long(), output_size=total)
-    offset = (torch.arange(total, **i32) - first[run]) * chunk
-    long_run = n[run] > 1
-    slot = torch.cumsum(long_run, 0, dtype=torch.int32) - 1
-    multi = torch.nonzero_static(several, size=runs).squeeze(1)
-    chunk_start = starts[run] + offset
-    chunk_length = torch.clamp(lengths[run] - offset, max=chunk)
-    chunk_dest = torch.where(long_run, -1 - slot, dests[run])
-    if order is not None:  # a run's chunks write their own slots: any chunk order gives the same sums
-        by = torch.sort(order[run], stable=True).indices
-        chunk_start, chunk_length, chunk_dest = chunk_start[by], chunk_length[by], chunk_dest[by]
-    if destinations is not None:
-        written = torch.zeros(destinations, dtype=torch.bool, device=dev)
+    total, slots, several = ends[:3, -1].tolist() if runs else (0, 0, 0)
+    empties = destinations - runs if destinations is not None else 0
+    chunk_start, chunk_length, chunk_dest = (torch.empty(total + empties, **i32) for _ in range(3))
+    run_slot, run_slots, run_dest = (torch.empty(several, **i32) for _ in range(3))
+    _warp.launch(K.lay_chunks, runs, [starts, lengths, dests, by, counts, ends, chunk],
+                 [chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest], starts)
+    if destinations is not None:  # the destinations no run has, ascending, as chunks of length 0
+        written = torch.zeros(destinations, dtype=torch.bool, device=starts.device)
         written[dests.long()] = True
-        empty = torch.nonzero_static(~written, size=destinations - dests.shape[0]).squeeze(1).int()  # no sync
-        chunk_start, chunk_length = (torch.cat([t, torch.zeros_like(empty)]) for t in (chunk_start, chunk_length))
-        chunk_dest = torch.cat([chunk_dest, empty])
-    return Schedule(
-        chunk_start.contiguous(),
-        chunk_length.contiguous(),
-        chunk_dest.contiguous(),
-        slot[first[multi].long()].contiguous(),
-        n[multi].contiguous(),
-        dests[multi].contiguous(),
-        slots,
-        destinations is not None,
-    )
+        chunk_dest[total:] = torch.nonzero_static(~written, size=empties).squeeze(1)  # no sync
+        chunk_start[total:] = 0
+        chunk_length[total:] = 0
+    return Schedule(chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest, slots, destinations is not None)
 
 
 DEFAULT_CHUNK = 64  # points per thread: the H100 sweep in bench/RESULTS.md (8..1024) found 64 as fast as unchunked
@@ -326,7 +313,7 @@ def bev_pool_plan(
 
 
 def ray_order(ranks_depth: Tensor, depth_shape: Sequence[int]) -> Tensor:
-    """A sort key per frustum point (flat index into depth [B, N, D, fH, fW]): (camera, column, depth bin).
+    """A sort key per frustum point (flat index into depth [B, N, D, fH, fW]): (camera, column, depth bin), int32.
 
     The pools' chunks go in this order of their cell's first point. A cell's points mostly sit on a few pixel
     columns at one depth bin (with one z cell every row of a column lands near the same spot), and the cell one
@@ -334,8 +321,10 @@ def ray_order(ranks_depth: Tensor, depth_shape: Sequence[int]) -> Tensor:
     L1. On the real rig, 27% of a 12-chunk block's row reads are distinct rows this way, 88% in cell order.
     """
     _, _, d, fh, fw = depth_shape
-    camera_bin, pixel = ranks_depth // (fh * fw), ranks_depth % (fh * fw)
-    return (camera_bin // d * fw + pixel % fw) * d + camera_bin % d
+    ranks_depth = ranks_depth.to(torch.int32).contiguous()
+    keys = torch.empty_like(ranks_depth)
+    _warp.launch(K.ray_keys, ranks_depth.shape[0], [ranks_depth, d, fh, fw], [keys], ranks_depth)
+    return keys
 
 
 def _bev_grid(xbound, ybound, zbound) -> tuple[List[float], List[float], List[int]]:

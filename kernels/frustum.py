@@ -135,32 +135,36 @@ def compact_frustum_points(
     cell: wp.array[wp.int32],
     kept: wp.array[wp.int32],
     kept_rank: wp.array[wp.int32],
-    depth_bins: int,
-    pixels: int,
     # outputs
     sort_keys: wp.array[wp.int32],
     ranks_depth: wp.array[wp.int32],
-    ranks_feat: wp.array[wp.int32],
 ):
-    """Kept frustum point r (inclusive scan of kept, minus one) in input order; ranks_feat = (b, n, h, w) pixel."""
+    """Kept frustum point r (inclusive scan of kept, minus one) in input order: its cell and its flat index."""
     tid = wp.tid()
     if kept[tid] == 1:
         r = kept_rank[tid] - 1
         sort_keys[r] = cell[tid]
         ranks_depth[r] = tid
-        cam = tid / (depth_bins * pixels)
-        ranks_feat[r] = cam * pixels + tid % pixels
 
 
 @wp.kernel
-def gather_by_order(
-    order: wp.array[wp.int32],
-    source: wp.array[wp.int32],
+def sorted_ranks(
+    sorted_cells: wp.array[wp.int32],
+    sorted_depth: wp.array[wp.int32],
+    depth_bins: int,
+    pixels: int,
     # outputs
-    dest: wp.array[wp.int32],
+    ranks_bev: wp.array[wp.int32],
+    ranks_depth: wp.array[wp.int32],
+    ranks_feat: wp.array[wp.int32],
 ):
+    """The plan's ranks from the sorted (cell, flat index) pairs (the radix sort's buffers, twice as long):
+    ranks_feat = the (b, n, h, w) pixel of the flat index (b, n, d, h, w)."""
     tid = wp.tid()
-    dest[tid] = source[order[tid]]
+    q = sorted_depth[tid]
+    ranks_bev[tid] = sorted_cells[tid]
+    ranks_depth[tid] = q
+    ranks_feat[tid] = q / (depth_bins * pixels) * pixels + q % pixels
 
 
 @wp.kernel
@@ -178,14 +182,16 @@ def mark_runs(
 
 @wp.kernel
 def run_bounds(
+    sorted_keys: wp.array[wp.int32],
     heads: wp.array[wp.int32],
     run_id: wp.array[wp.int32],
     count: int,
     # outputs
     run_start: wp.array[wp.int32],
     run_end: wp.array[wp.int32],
+    run_key: wp.array[wp.int32],
 ):
-    """[start, end) of each run of equal sorted keys (run_id = inclusive scan of heads).
+    """[start, end) and key of each run of equal sorted keys (run_id = inclusive scan of heads).
 
     Each bound is written by its own thread (the run's first / last element): no
     thread reads what another writes in this launch.
@@ -194,6 +200,7 @@ def run_bounds(
     r = run_id[tid] - 1
     if heads[tid] == 1:
         run_start[r] = tid
+        run_key[r] = sorted_keys[tid]
     if tid == count - 1 or heads[tid + 1] == 1:
         run_end[r] = tid + 1
 

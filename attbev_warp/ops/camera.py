@@ -347,10 +347,9 @@ def _runs(sorted_keys: Tensor, count: int, like: Tensor) -> tuple[Tensor, Tensor
     _warp.launch(K.mark_runs, count, [sorted_keys], [heads], like)
     _warp.scan(heads, run_id, inclusive=True)
     runs = int(run_id[count - 1]) if count else 0
-    starts = torch.empty(runs, dtype=torch.int32, device=dev)
-    ends = torch.empty(runs, dtype=torch.int32, device=dev)
-    _warp.launch(K.run_bounds, count, [heads, run_id, count], [starts, ends], like)
-    return starts, ends - starts, sorted_keys[:count][starts.long()]
+    starts, ends, keys = (torch.empty(runs, dtype=torch.int32, device=dev) for _ in range(3))
+    _warp.launch(K.run_bounds, count, [sorted_keys, heads, run_id, count], [starts, ends, keys], like)
+    return starts, ends - starts, keys
 
 
 def pixel_groups(ranks_depth: Tensor, ranks_feat: Tensor, ranks_bev: Tensor, pixels: int) -> tuple[Tensor, ...]:
@@ -382,19 +381,15 @@ def _bev_pool_plan_op(
     )
     _warp.scan(kept, kept_rank, inclusive=True)
     k = int(kept_rank[total - 1]) if total else 0  # host sync: the number of kept points
-    sorted_cells = torch.empty(2 * k, **i32)  # compacted, then sorted in place (2k: the radix sort's scratch half)
-    order = torch.empty(2 * k, **i32)
-    depth_idx = torch.empty(k, **i32)
-    feat_idx = torch.empty(k, **i32)
-    _warp.launch(K.compact_frustum_points, total, [cell, kept, kept_rank, d, pixels], [sorted_cells, depth_idx, feat_idx],
+    # compacted in frustum order, then sorted in place by cell, stably (2k: the radix sort's scratch half)
+    sorted_cells = torch.empty(2 * k, **i32)
+    sorted_depth = torch.empty(2 * k, **i32)
+    _warp.launch(K.compact_frustum_points, total, [cell, kept, kept_rank], [sorted_cells, sorted_depth], geometry)
+    _warp.radix_sort_pairs(sorted_cells, sorted_depth, k, max((b * gz * gx * gy - 1).bit_length(), 1))
+    ranks_bev, ranks_depth, ranks_feat = (torch.empty(k, **i32) for _ in range(3))
+    _warp.launch(K.sorted_ranks, k, [sorted_cells, sorted_depth, d, pixels], [ranks_bev, ranks_depth, ranks_feat],
                  geometry)
-    order[:k] = torch.arange(k, **i32)
-    _warp.radix_sort_pairs(sorted_cells, order, k, max((b * gz * gx * gy - 1).bit_length(), 1))
-    ranks_depth = torch.empty(k, **i32)
-    ranks_feat = torch.empty(k, **i32)
-    _warp.launch(K.gather_by_order, k, [order, depth_idx], [ranks_depth], geometry)
-    _warp.launch(K.gather_by_order, k, [order, feat_idx], [ranks_feat], geometry)
-    interval_starts, interval_lengths, interval_cells = _runs(sorted_cells, k, geometry)
+    interval_starts, interval_lengths, interval_cells = _runs(ranks_bev, k, geometry)
     # Group by pixel straight from the frustum order (a pixel's points are its depth bins).
     pixel_lengths = torch.empty(b * n * pixels, **i32)
     pixel_starts = torch.empty(b * n * pixels, **i32)
@@ -404,7 +399,7 @@ def _bev_pool_plan_op(
     _warp.scan(pixel_lengths, pixel_starts, inclusive=False)
     _warp.launch(K.group_by_pixel, b * n * pixels, [kept, cell, pixel_starts, d, pixels],
                  [pixel_ranks_depth, pixel_ranks_bev], geometry)
-    return (ranks_depth, ranks_feat, sorted_cells[:k].clone(), interval_starts, interval_lengths, interval_cells,
+    return (ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, interval_cells,
             pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths)
 
 

@@ -35,6 +35,16 @@ def translation(m: wp.mat44) -> wp.vec3:
     return wp.vec3(m[0, 3], m[1, 3], m[2, 3])
 
 
+@wp.func
+def inverse_or_nan(m: wp.mat33) -> wp.mat33:
+    """m^-1, or all NaN for a singular m (wp.inverse would return zeros: finite points, all at the camera): the
+    camera's frustum points then come out non-finite, and the plan drops them."""
+    det = wp.determinant(m)
+    if det == 0.0 or not wp.isfinite(det):
+        return wp.mat33(wp.nan, wp.nan, wp.nan, wp.nan, wp.nan, wp.nan, wp.nan, wp.nan, wp.nan)
+    return wp.inverse(m)
+
+
 @wp.kernel
 def rig_transforms(
     cam2lidar: wp.array[wp.mat44],
@@ -56,9 +66,9 @@ def rig_transforms(
     img = img_aug[cam]
     c2l = cam2lidar[cam]
     aug = lidar_aug[cam / cams_per_sample]
-    undo_img_rot[cam] = wp.inverse(rotation(img))
+    undo_img_rot[cam] = inverse_or_nan(rotation(img))
     img_trans[cam] = translation(img)
-    to_lidar_rot[cam] = rotation(aug) @ (rotation(c2l) @ wp.inverse(intrinsics[cam]))
+    to_lidar_rot[cam] = rotation(aug) @ (rotation(c2l) @ inverse_or_nan(intrinsics[cam]))
     to_lidar_trans[cam] = rotation(aug) @ translation(c2l) + translation(aug)
 
 
@@ -624,8 +634,7 @@ def project_points_nearest(
     an atomic min: order-independent)."""
     i, n = wp.tid()
     aug = lidar_aug[b]
-    undo = wp.inverse(wp.mat33(aug[0, 0], aug[0, 1], aug[0, 2], aug[1, 0], aug[1, 1], aug[1, 2], aug[2, 0], aug[2, 1], aug[2, 2]))
-    p = undo @ (wp.vec3(points[i, 0], points[i, 1], points[i, 2]) - wp.vec3(aug[0, 3], aug[1, 3], aug[2, 3]))
+    p = wp.inverse(rotation(aug)) @ (wp.vec3(points[i, 0], points[i, 1], points[i, 2]) - translation(aug))
     m = lidar2image[b * cameras + n]
     q = wp.vec3(
         m[0, 0] * p[0] + m[0, 1] * p[1] + m[0, 2] * p[2] + m[0, 3],

@@ -52,6 +52,19 @@ def test_frustum_geometry_matches_reference(device, b, n):
     torch.testing.assert_close(camera.frustum_geometry(rig[0], rig[1][..., :3, :3], *rig[2:], **SMALL), got)
 
 
+def test_singular_camera_matrices_give_nan_points_that_the_plan_drops(device):
+    cam2lidar, k, img_aug, lidar_aug = (t.to(device) for t in random_rig(1, 3))
+    k, img_aug = k.clone(), img_aug.clone()
+    k[0, 1, 0] = 0.0  # camera 1: K with a zero row
+    img_aug[0, 2, 1, :3] = 0.0  # camera 2: an image-aug rotation with a zero row
+    geometry = camera.frustum_geometry(cam2lidar, k, img_aug, lidar_aug, **SMALL)
+    finite = torch.isfinite(geometry).all(-1)
+    assert finite[0, 0].all() and not finite[0, 1].any() and not finite[0, 2].any()
+    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    per_camera = 15 * 8 * 22
+    assert plan.ranks_depth.numel() > 0 and bool((plan.ranks_depth < per_camera).all())  # camera 0's points only
+
+
 def test_frustum_values_are_bevfusions():
     us, vs, ds = camera.frustum_values((256, 704), (32, 88), (1.0, 60.0, 0.5))
     assert len(ds) == 118 and ds[0] == 1.0 and ds[-1] == 59.5

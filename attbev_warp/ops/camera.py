@@ -72,7 +72,9 @@ def frustum_geometry(
     Returns:
         float32 [B, N, D, fH, fW, 3]: (x, y, z) of the pixel (u, v) = (linspace(0, W-1, fW)[j],
         linspace(0, H-1, fH)[i]) at depth d: undo the image augmentation, unproject with K,
-        camera -> LiDAR, LiDAR augmentation. Matrices are combined in float32.
+        camera -> LiDAR, LiDAR augmentation. Matrices are combined in float32. A camera whose K or
+        image-augmentation rotation is singular gets NaN points (bev_pool_plan drops them; BEVFusion's
+        torch.inverse would raise, after a host wait on CUDA).
     """
     if _mode.reference():
         return frustum_geometry_reference(cam2lidar, camera_intrinsics, img_aug, lidar_aug, image_size, feature_size, dbound)

@@ -239,22 +239,45 @@ def test_detector_on_reference_ops_matches_warp_ops(preset, device, monkeypatch)
     torch.testing.assert_close(got_heat, want_heat, rtol=1e-3, atol=1e-3)
 
 
+def test_cuda_graphs_replace_frees_the_stages_other_graphs(monkeypatch):
+    """replace=True (the view transform's graph per plan): a capture under a new key drops that name's other graphs,
+    not other names'. Captures are faked (CPU): the policy, not CUDA, is under test."""
+    from attbev_warp.nn.graphs import CUDAGraphs
+
+    class Replayed:
+        def replay(self):
+            pass
+
+    monkeypatch.setattr(CUDAGraphs, "_capture", staticmethod(lambda fn, inputs: (Replayed(), inputs, fn(*inputs))))
+    graphs, x = CUDAGraphs(), torch.ones(2)
+    graphs("view", lambda t: t * 2, x, key=(1,), replace=True)
+    graphs("fuser", lambda t: t * 3, x, key=(1,))
+    graphs("fuser", lambda t: t * 3, x, key=(2,))
+    assert torch.equal(graphs("view", lambda t: t * 5, x, key=(2,), replace=True), x * 5)
+    assert sorted(s[:2] for s in graphs._graphs) == [("fuser", (1,)), ("fuser", (2,)), ("view", (2,))]
+
+
 @requires_cuda
 @pytest.mark.parametrize("amp", [None, torch.float16])
 def test_cuda_graphs_replay_the_eager_model(amp):
     """With cuda_graphs on, the fixed-shape stages replay graphs captured on the first call: the same outputs as
-    eager, for a second frame with other images too (inputs are copied in, outputs copied out)."""
+    eager, for a second frame with other images too (inputs are copied in, outputs copied out), and for another
+    calibration (the view transform's graph reads the plan: it is captured again, replacing the old one)."""
     torch.manual_seed(0)
     model = build_model("attbev-tiny").eval().cuda()
     batch = sample.sample_batch(model.cfg.image_size, device="cuda")
     other = dict(batch, images=batch["images"].flip(-1))
+    moved = dict(batch, camera2lidar=batch["camera2lidar"].clone())
+    moved["camera2lidar"][..., 0, 3] += 1.0  # the cameras 1 m further forward: another plan
     with torch.no_grad(), torch.autocast("cuda", dtype=amp or torch.float32, enabled=amp is not None):
-        want = [model(b)["dense_heatmap"] for b in (batch, other)]
+        want = [model(b)["dense_heatmap"] for b in (batch, other, moved)]
         model.cuda_graphs = True
         got = [model(b)["dense_heatmap"] for b in (batch, other, batch)]
-    assert len(model._graphs) == 4  # image, fuser, decoder, head: captured once each
-    assert not torch.equal(want[0], want[1])
-    for g, w in zip(got, want + want[:1]):
+        assert len(model._graphs) == 5  # image, view transform, fuser, decoder, head: captured once each
+        got.append(model(moved)["dense_heatmap"])
+    assert len(model._graphs) == 5  # the view transform's graph of the old plan is gone
+    assert not torch.equal(want[0], want[1]) and not torch.equal(want[0], want[2])
+    for g, w in zip(got, [want[0], want[1], want[0], want[2]]):
         torch.testing.assert_close(g, w, rtol=1e-3, atol=1e-3)
     model.cuda_graphs = False  # frees them
     assert len(model._graphs) == 0

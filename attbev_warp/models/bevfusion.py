@@ -14,8 +14,8 @@ holds ``points`` (B clouds [N, 5]), ``images`` [B, 6, 3, H, W] (normalised) and 
 calibration ``lidar2image``, ``camera_intrinsics``, ``camera2lidar``, ``img_aug_matrix`` [B, 6, 4, 4],
 ``lidar_aug_matrix`` [B, 4, 4].
 
-``model.cuda_graphs = True`` replays the fixed-shape stages (image backbone + neck, fuser, BEV
-decoder, head) as CUDA graphs at CUDA inference (see :mod:`attbev_warp.nn.graphs`): the first call
+``model.cuda_graphs = True`` replays the fixed-shape stages (image backbone + neck, the view transform after its
+depth image and plan, fuser, BEV decoder, head) as CUDA graphs at CUDA inference (see :mod:`attbev_warp.nn.graphs`): the first call
 per input shape and autocast dtype captures them, later calls replay. Off by default.
 """
 
@@ -33,6 +33,7 @@ import torch
 import yaml
 from torch import Tensor, nn
 
+from attbev_warp import ops
 from attbev_warp.nn import (
     SECOND,
     SECONDFPN,
@@ -198,12 +199,29 @@ class BEVFusion(nn.Module):
         if not on:
             self._graphs.clear()
 
-    def _fixed(self, name: str, fn, *inputs: Tensor):
+    def _replays(self, x: Tensor) -> bool:
+        return self.cuda_graphs and not self.training and not torch.is_grad_enabled() and x.is_cuda
+
+    def _fixed(self, name: str, fn, *inputs: Tensor, key: tuple = (), replace: bool = False):
         """fn(*inputs) for a fixed-shape stage: replayed from a CUDA graph when ``cuda_graphs`` is on at CUDA
-        inference, else eager."""
-        if self.cuda_graphs and not self.training and not torch.is_grad_enabled() and inputs[0].is_cuda:
-            return self._graphs(name, fn, *inputs, key=(next(self.parameters()).data_ptr(),))
+        inference, else eager. ``key``: what else the stage reads by address, besides the parameters."""
+        if self._replays(inputs[0]):
+            return self._graphs(name, fn, *inputs, key=(next(self.parameters()).data_ptr(), *key), replace=replace)
         return fn(*inputs)
+
+    def _view_transform(self, cam: Tensor, batch: dict) -> Tensor:
+        vt = self.view_transform
+        if not self._replays(cam) or ops.reference_enabled():
+            return vt(cam, batch["points"], batch["lidar2image"], batch["camera_intrinsics"], batch["camera2lidar"],
+                      batch["img_aug_matrix"], batch["lidar_aug_matrix"])
+        # the depth image (launch sizes follow the points) and the plan (host waits) stay eager; the graph reads
+        # the plan's tensors by address, so it is keyed on them and replaced when the calibration changes
+        depth_image = ops.points_to_depth(batch["points"], batch["lidar2image"], batch["img_aug_matrix"],
+                                          batch["lidar_aug_matrix"], vt.image_size)
+        plan = vt.plan(batch["camera2lidar"], batch["camera_intrinsics"], batch["img_aug_matrix"], batch["lidar_aug_matrix"])
+        tensors = (*plan[:10], *plan.pool[:6])
+        key = (*((t.data_ptr(), t.numel()) for t in tensors), plan.pool.slots, plan.pool.complete)
+        return self._fixed("view", lambda f, d: vt.lift(f, d, plan), cam, depth_image, key=key, replace=True)
 
     def extract_feat(self, batch: dict, timer: StageTimer | None = None) -> Tensor:
         stage = timer or _untimed
@@ -213,10 +231,7 @@ class BEVFusion(nn.Module):
             cam = self._fixed("image", lambda x: self.img_neck(self.img_backbone(x))[0], images.flatten(0, 1))
             cam = cam.view(b, n, *cam.shape[1:])
         with stage("view transform"):
-            cam_bev = self.view_transform(
-                cam, batch["points"], batch["lidar2image"], batch["camera_intrinsics"], batch["camera2lidar"],
-                batch["img_aug_matrix"], batch["lidar_aug_matrix"],
-            )
+            cam_bev = self._view_transform(cam, batch)
         with stage("voxelize + VFE"):
             feats, coords = self.pts_voxel_encoder(batch["points"])
         with stage("sparse encoder"):

@@ -125,16 +125,26 @@ class DepthLSSTransform(nn.Module):
         img_aug_matrix: Tensor,
         lidar_aug_matrix: Tensor,
     ) -> Tensor:
-        b, n, c, fh, fw = img_feats.shape
         depth_image = ops.points_to_depth(points, lidar2image, img_aug_matrix, lidar_aug_matrix, self.image_size)
-        d = self.dtransform(depth_image.view(b * n, 1, *self.image_size).to(img_feats.dtype))
-        x = self.depthnet(torch.cat([d, img_feats.view(b * n, c, fh, fw)], dim=1))
-        depth = x[:, : self.depth_bins].softmax(dim=1).view(b, n, self.depth_bins, fh, fw)
-        context = x[:, self.depth_bins : self.depth_bins + self.out_channels].view(b, n, self.out_channels, fh, fw)
         if ops.reference_enabled():  # the materialised lift + index_add that BEVFusion's design replaces
+            depth, context = self._depth_context(img_feats, depth_image)
             geometry = ops.frustum_geometry(camera2lidar, camera_intrinsics, img_aug_matrix, lidar_aug_matrix,
                                             self.image_size, self.feature_size, self.dbound)
             bev = ops.bev_pool_reference(depth, context, geometry, *self.bounds, exact_bevfusion=self.exact_bevfusion_index)
             return self.downsample(bev)
-        plan = self.plan(camera2lidar, camera_intrinsics, img_aug_matrix, lidar_aug_matrix)
+        return self.lift(img_feats, depth_image, self.plan(camera2lidar, camera_intrinsics, img_aug_matrix, lidar_aug_matrix))
+
+    def lift(self, img_feats: Tensor, depth_image: Tensor, plan: ops.BEVPoolPlan) -> Tensor:
+        """The BEV features from the image features [B, N, C, fH, fW] and the depth image [B, N, 1, H, W] with a
+        plan: forward after its data-dependent steps (the depth image's projection, the plan's build), so fixed
+        sizes and no host waits: what a CUDA graph can replay (:class:`attbev_warp.models.BEVFusion`)."""
+        depth, context = self._depth_context(img_feats, depth_image)
         return self.downsample(ops.bev_pool(depth, context, plan))
+
+    def _depth_context(self, img_feats: Tensor, depth_image: Tensor) -> tuple[Tensor, Tensor]:
+        b, n, c, fh, fw = img_feats.shape
+        d = self.dtransform(depth_image.view(b * n, 1, *self.image_size).to(img_feats.dtype))
+        x = self.depthnet(torch.cat([d, img_feats.view(b * n, c, fh, fw)], dim=1))
+        depth = x[:, : self.depth_bins].softmax(dim=1).view(b, n, self.depth_bins, fh, fw)
+        context = x[:, self.depth_bins : self.depth_bins + self.out_channels].view(b, n, self.out_channels, fh, fw)
+        return depth, context

@@ -4,8 +4,8 @@ Eager PyTorch pays host time for every kernel it launches (~5-20 µs); Swin-T on
 hundreds of small kernels, so at B = 1 the GPU mostly waits for the host. A CUDA graph records a
 stage's kernels once and replays them with one launch. It only fits work whose shapes, kernels and
 memory do not change between calls and that never waits on the GPU (no ``.item()``, no
-data-dependent sizes): the image backbone + neck, and the fuser + BEV decoder + head; not the
-voxelization, the sparse encoder or the decode, whose sizes follow the data.
+data-dependent sizes): the image backbone + neck, the view transform after its depth image and plan, and the
+fuser + BEV decoder + head; not the voxelization, the sparse encoder or the decode, whose sizes follow the data.
 """
 
 from __future__ import annotations
@@ -41,10 +41,15 @@ class CUDAGraphs:
     def clear(self) -> None:
         self._graphs.clear()
 
-    def __call__(self, name: str, fn: Callable[..., Any], *inputs: Tensor, key: tuple = ()) -> Any:
+    def __call__(self, name: str, fn: Callable[..., Any], *inputs: Tensor, key: tuple = (), replace: bool = False) -> Any:
+        """``replace``: a new capture for ``name`` first frees its other graphs (a stage whose key changes with the
+        data, such as the view transform's plan per calibration, would otherwise keep one graph's memory per key)."""
         sig = (name, key, *_signature(inputs))
         entry = self._graphs.get(sig)
         if entry is None:
+            if replace:
+                for other in [s for s in self._graphs if s[0] == name]:
+                    del self._graphs[other]
             entry = self._graphs[sig] = self._capture(fn, inputs)
         graph, static_inputs, static_out = entry
         for static, x in zip(static_inputs, inputs):

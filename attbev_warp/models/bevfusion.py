@@ -219,9 +219,8 @@ class BEVFusion(nn.Module):
         depth_image = ops.points_to_depth(batch["points"], batch["lidar2image"], batch["img_aug_matrix"],
                                           batch["lidar_aug_matrix"], vt.image_size)
         plan = vt.plan(batch["camera2lidar"], batch["camera_intrinsics"], batch["img_aug_matrix"], batch["lidar_aug_matrix"])
-        tensors = (*plan[:10], *plan.pool[:6])
-        key = (*((t.data_ptr(), t.numel()) for t in tensors), plan.pool.slots, plan.pool.complete)
-        return self._fixed("view", lambda f, d: vt.lift(f, d, plan), cam, depth_image, key=key, replace=True)
+        return self._fixed("view", lambda f, d: vt.lift(f, d, plan), cam, depth_image, key=plan.storage_key(),
+                           replace=True)
 
     def extract_feat(self, batch: dict, timer: StageTimer | None = None) -> Tensor:
         stage = timer or _untimed

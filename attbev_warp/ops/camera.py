@@ -272,6 +272,12 @@ class BEVPoolPlan(NamedTuple):
     def device(self) -> torch.device:
         return self.ranks_depth.device
 
+    def storage_key(self) -> tuple:
+        """Address and size of each of the plan's tensors, with the schedule's slot count and completeness: what a
+        CUDA graph of bev_pool over this plan depends on (it reads the tensors by address)."""
+        tensors = (*self[:10], *self.pool[:6])
+        return (*((t.data_ptr(), t.numel()) for t in tensors), self.pool.slots, self.pool.complete)
+
     @property
     def pixel_groups(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """(pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths): what the backward walks."""

@@ -631,16 +631,12 @@ def project_points_nearest(
 ):
     """Point i of sample b's cloud (x, y, z in its first columns) into camera n: undo the LiDAR augmentation,
     project, apply the image augmentation; the nearest point per pixel is kept (depth starts at +inf and takes
-    an atomic min: order-independent)."""
+    an atomic min: order-independent). A singular LiDAR augmentation makes every point NaN: none is kept."""
     i, n = wp.tid()
     aug = lidar_aug[b]
-    p = wp.inverse(rotation(aug)) @ (wp.vec3(points[i, 0], points[i, 1], points[i, 2]) - translation(aug))
+    p = inverse_or_nan(rotation(aug)) @ (wp.vec3(points[i, 0], points[i, 1], points[i, 2]) - translation(aug))
     m = lidar2image[b * cameras + n]
-    q = wp.vec3(
-        m[0, 0] * p[0] + m[0, 1] * p[1] + m[0, 2] * p[2] + m[0, 3],
-        m[1, 0] * p[0] + m[1, 1] * p[1] + m[1, 2] * p[2] + m[1, 3],
-        m[2, 0] * p[0] + m[2, 1] * p[1] + m[2, 2] * p[2] + m[2, 3],
-    )
+    q = rotation(m) @ p + translation(m)
     dist = q[2]
     z = wp.clamp(q[2], 1e-5, 1e5)
     q = wp.vec3(q[0] / z, q[1] / z, z)

@@ -288,6 +288,11 @@ def test_points_to_depth_nearest_wins():
     pts = torch.tensor([[2.0, 2.0, 4.0], [1.0, 1.0, 2.0], [3.0, 3.0, 6.0], [1.0, 1.0, -2.0]])
     depth = camera.points_to_depth([pts], lidar2image, torch.eye(4).view(1, 1, 4, 4), torch.eye(4).view(1, 4, 4), (4, 4))
     assert depth[0, 0, 0, 0, 0] == 2.0 and int((depth > 0).sum()) == 1  # behind the camera: dropped
+    singular = torch.diag(torch.tensor([1.0, 1.0, 0.0, 1.0])).view(1, 4, 4)  # flattens z: no inverse
+    ahead = lidar2image.clone()
+    ahead[..., 2, 3] = 1.0  # the LiDAR origin 1 m in front of the camera
+    depth = camera.points_to_depth([pts], ahead, torch.eye(4).view(1, 1, 4, 4), singular, (4, 4))
+    assert not depth.any()  # every point NaN, none kept (wp.inverse's zeros would put them all at the origin)
 
 
 def test_real_frame_depth_map_and_gt_centres(device):

@@ -644,7 +644,8 @@ def points_to_depth(
         that lands there, 0 where none does. A point is undone through lidar_aug, projected,
         moved by img_aug, and kept when 0 <= row < H, 0 <= col < W and depth > 0; its pixel is
         (int(row), int(col)). BEVFusion lets the last write win (nondeterministic on CUDA);
-        the nearest is what a depth image should hold and is deterministic.
+        the nearest is what a depth image should hold and is deterministic. A singular lidar_aug
+        keeps no point (all zeros).
     """
     if _mode.reference():
         return points_to_depth_reference(points, lidar2image, img_aug, lidar_aug, image_size)

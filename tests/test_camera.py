@@ -228,6 +228,8 @@ def test_bev_pool_bad_input(device):
         camera.bev_pool(depth[:, :, :-1], feats, plan)
     with pytest.raises(ValueError, match="feats must be"):
         camera.bev_pool(depth, feats[..., :-1], plan)
+    with pytest.raises(ValueError, match="with C >= 1"):
+        camera.bev_pool(depth, feats[:, :, :0], plan)
     with pytest.raises(TypeError, match="plan must be a BEVPoolPlan"):
         camera.bev_pool(depth, feats, tuple(plan))
     with pytest.raises(ValueError, match="plan is on"):
@@ -238,6 +240,14 @@ def test_bev_pool_bad_input(device):
         camera.bev_pool_plan(geometry[..., :2])
     with pytest.raises(ValueError, match="img_aug must have shape"):
         camera.frustum_geometry(*rig[:2], rig[2][:, :1], rig[3])
+    with pytest.raises(ValueError, match="xbound must be finite"):
+        camera.bev_pool_plan(geometry, xbound=(float("-inf"), 10, 1))
+    for kw, match in ((dict(dbound=(5, 1, 1)), "dbound must be"), (dict(dbound=(1, 5, 0)), "dbound must be"),
+                      (dict(dbound=(1.0, 5.0)), "dbound must have 3 numbers"),
+                      (dict(feature_size=(-1, 8)), r"feature_size\[0\] must be > 0"),
+                      (dict(image_size=(16.5, 32)), r"image_size\[0\] must be an int")):
+        with pytest.raises((ValueError, TypeError), match=match):
+            camera.frustum_geometry(*rig, **kw)
 
 
 def test_plan_moves_between_devices(device):
@@ -279,6 +289,8 @@ def test_points_to_depth_bad_input():
         camera.points_to_depth(pts, eye4, eye4[:, :1], torch.eye(4)[None])
     with pytest.raises(ValueError, match="C >= 3"):
         camera.points_to_depth([torch.zeros(5, 2)], eye4, eye4, torch.eye(4)[None])
+    with pytest.raises(ValueError, match=r"image_size\[0\] must be > 0"):
+        camera.points_to_depth(pts, eye4, eye4, torch.eye(4)[None], (-4, 32))
     with pytest.raises(TypeError, match="points\\[0\\] must have dtype"):
         camera.points_to_depth([torch.zeros(5, 3, dtype=torch.int64)], eye4, eye4, torch.eye(4)[None])
 
@@ -387,3 +399,11 @@ def test_view_transform_ops_under_autocast(device):
     with pytest.raises(TypeError, match="must be float32"):
         camera._frustum_geometry_op(*camera.frustum_values(SMALL["image_size"], SMALL["feature_size"], SMALL["dbound"], device),
                                     *(t.half() for t in camera._rig_matrices(*rig)))
+
+
+def test_empty_batch_gives_empty_plan_and_output():
+    geometry = torch.zeros(0, 2, 4, 3, 5, 3)  # B = 0
+    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    assert plan.ranks_depth.numel() == 0 and plan.bev_shape == (0, 1, 40, 40)
+    out = camera.bev_pool(torch.rand(0, 2, 4, 3, 5), torch.rand(0, 2, 6, 3, 5), plan)
+    assert out.shape == (0, 6, 40, 40)

@@ -134,6 +134,9 @@ def test_cbam_bad_input(device):
     x = rand((1, 4, 3, 3), device)
     with pytest.raises(ValueError, match="x must have 4 dimensions"):
         ops.channel_pool(x[0])
+    for empty, op in ((x[:, :0], ops.spatial_pool), (x[:, :, :0], ops.channel_pool)):  # a mean or max over nothing
+        with pytest.raises(ValueError, match="C, H, W >= 1"):
+            op(empty)
     with pytest.raises(TypeError, match="x must have dtype"):
         ops.spatial_pool(x.long())
     with pytest.raises(ValueError, match="channel_scale must have shape"):

@@ -88,6 +88,10 @@ def test_dynamic_scatter_bad_input():
         mmcv.dynamic_scatter(torch.zeros(4, 2), torch.zeros(3, 3, dtype=torch.int32))
     with pytest.raises(TypeError, match="coors must have dtype"):
         mmcv.dynamic_scatter(torch.zeros(4, 2), torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="max_voxels must be an int or a"):
+        mmcv.Voxelization(VS, PCR, 5, max_voxels=(1, 2, 3))
+    with pytest.raises(ValueError, match="H must be > 0"):
+        bevfusion.bev_pool(torch.zeros(2, 3), torch.zeros(2, 4, dtype=torch.int32), 1, 1, -2, 2)
 
 
 def test_bevfusion_bev_pool_matches_mmdet3d_semantics(device):
@@ -148,3 +152,33 @@ def test_bevdet_bev_pool_v2_matches_reference(device):
     want_grads = torch.autograd.grad(want, (depth, feat), g)
     for a, w in zip(got_grads, want_grads):
         torch.testing.assert_close(a, w)
+
+
+def test_bevdet_bev_pool_v2_rejects_indices_outside_their_tensors():
+    """BEVDet's kernel reads and writes past its buffers for these; the twin raises, naming what is wrong."""
+    from attbev_warp.compat.bevdet import bev_pool_v2
+
+    depth, feat = torch.rand(1, 1, 2, 2, 2), torch.rand(1, 1, 2, 2, 4)  # D = 2, 2 x 2 pixels, C = 4
+    i32 = lambda *v: torch.tensor(v, dtype=torch.int32)  # noqa: E731
+    good = dict(ranks_depth=i32(0, 1, 2, 7), ranks_feat=i32(0, 1, 2, 3), ranks_bev=i32(0, 0, 3, 3),
+                interval_starts=i32(0, 2), interval_lengths=i32(2, 2))
+    call = lambda **kw: bev_pool_v2(depth, feat, bev_feat_shape=(1, 1, 2, 2, 4), **{**good, **kw})  # noqa: E731
+    out = call()
+    assert out.shape == (1, 4, 1, 2, 2)
+    torch.testing.assert_close(out[0, :, 0, 0, 0], depth.view(-1)[0] * feat.view(4, 4)[0] + depth.view(-1)[1] * feat.view(4, 4)[1])
+    for kw, match in (
+        (dict(ranks_feat=i32(0, 1, 2, 4)), r"ranks_feat must lie in \[0, 4\)"),
+        (dict(ranks_depth=i32(0, 1, 2, 8)), r"ranks_depth must lie in \[0, 8\)"),
+        (dict(ranks_depth=i32(0, 1, 2, -3)), r"ranks_depth must lie in \[0, 8\)"),
+        (dict(ranks_bev=i32(0, 0, 4, 4)), r"ranks_bev must lie in \[0, 4\)"),
+        (dict(interval_lengths=i32(2, 5)), r"intervals .* lie in \[0, K = 4\)"),
+        (dict(interval_lengths=i32(2, 0)), r"intervals .* non-empty"),
+        (dict(ranks_bev=i32(0, 0, 3)), "ranks_bev must have the K = 4 entries"),
+        (dict(interval_lengths=i32(2, 2, 0)), "interval_lengths must match"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            call(**kw)
+    with pytest.raises(ValueError, match="bev_feat_shape must be 5 positive ints"):
+        bev_pool_v2(depth, feat, bev_feat_shape=(1, 2, 2, 4), **good)
+    with pytest.raises(ValueError, match="B = 2 must be depth's batch size 1"):
+        bev_pool_v2(depth, feat, bev_feat_shape=(2, 1, 2, 2, 4), **good)

@@ -111,6 +111,8 @@ def test_bad_input():
         ops.hard_voxelize(pts, [1, -1, 1], [0, 0, 0, 2, 2, 2], 3, 10)
     with pytest.raises(TypeError, match="points must have dtype"):
         ops.hard_voxelize(pts.long(), [1, 1, 1], [0, 0, 0, 2, 2, 2], 3, 10)
+    with pytest.raises(ValueError, match="cannot pack"):  # 4e6 ** 3 cells: keys past the sort's 62 bits
+        ops.hard_voxelize(pts, [1e-6] * 3, [0, 0, 0, 4, 4, 4], 5, 10)
 
 
 @settings(max_examples=30, deadline=None)

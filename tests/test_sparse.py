@@ -99,6 +99,11 @@ def test_sparse_tensor_and_conv_bad_input():
             SparseTensor(feats, torch.tensor(bad, dtype=torch.int32), (4, 4, 4), 2)
     with pytest.raises(ValueError, match="SubMConv3d: features must have 5 channels, got 3"):
         SubMConv3d(5, 2, 3)(SparseTensor(feats, idx, (4, 4, 4), 2))
+    for algorithm in sparse_ops.ALGORITHMS:  # an entry past M_in would read outside features (the fused kernel)
+        for kmap in ([[0, 1, 1000000]], [[0, -2, 1]]):
+            with pytest.raises(ValueError, match=r"kmap entries must lie in \[-1, M_in = 2\)"):
+                sparse_ops.sparse_conv(torch.randn(2, 4), torch.randn(3, 1, 4), torch.tensor(kmap, dtype=torch.int32),
+                                       algorithm)
 
 
 @pytest.mark.parametrize("algorithm", sparse_ops.ALGORITHMS)

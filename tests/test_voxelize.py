@@ -122,6 +122,8 @@ def test_non_contiguous_points(device):
         (dict(batch_index=torch.zeros(5)), TypeError, "batch_index must have dtype"),
         (dict(batch_index=torch.zeros(5, dtype=torch.int64, device="meta")), ValueError, "must be on cpu"),
         (dict(batch_index=torch.tensor([0, 1, -1, 0, 0])), ValueError, ">= 0"),
+        (dict(batch_index=torch.full((5,), 2**31)), ValueError, "batch_index must be < 2"),  # int32 coords
+        (dict(voxel_size="abc"), TypeError, "voxel_size must be a sequence of 3 numbers"),
         (dict(voxel_size=[1e-3, 1e-3, 1e-3], point_cloud_range=[0, 0, 0, 2000, 2000, 2000]), ValueError, "cannot pack"),
     ],
 )

@@ -57,6 +57,8 @@ def bev_pool(feats: Tensor, coords: Tensor, B: int, D: int, H: int, W: int) -> T
     _checks.tensor("coords", coords, ndim=2, dtypes=_checks.INT_DTYPES, device=feats.device)
     if coords.shape != (feats.shape[0], 4):
         raise ValueError(f"coords must be [n, 4] (x, y, z, b) with n = feats.shape[0] = {feats.shape[0]}, got {tuple(coords.shape)}")
+    for name, v in (("B", B), ("D", D), ("H", H), ("W", W)):
+        _checks.positive_int(name, v)
     c = coords.long()
     x, y, z, b = c.unbind(1)
     kept = (x >= 0) & (x < H) & (y >= 0) & (y < W) & (z >= 0) & (z < D) & (b >= 0) & (b < B)

@@ -77,6 +77,8 @@ class Voxelization(nn.Module):
         self.point_cloud_range = list(point_cloud_range)
         self.max_num_points = max_num_points
         self.max_voxels = tuple(max_voxels) if isinstance(max_voxels, (tuple, list)) else (max_voxels, max_voxels)
+        if len(self.max_voxels) != 2:
+            raise ValueError(f"max_voxels must be an int or a (train, test) pair, got {max_voxels!r}")
         self.deterministic = deterministic
         # (x, y, z) cell counts, as mmcv exposes them (BEVFusion reads grid_size to size its sparse tensor).
         self.grid_size = torch.tensor(g.shape)

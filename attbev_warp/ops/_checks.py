@@ -89,11 +89,20 @@ def floats(name: str, seq, n: int) -> tuple[float, ...]:
         seq = seq.tolist()
     try:
         vals = tuple(float(v) for v in seq)
-    except TypeError:
-        raise TypeError(f"{name} must be a sequence of {n} numbers, got {type(seq).__name__}") from None
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a sequence of {n} numbers, got {seq!r}") from None
     if len(vals) != n:
         raise ValueError(f"{name} must have {n} numbers, got {len(vals)}")
+    if not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"{name} must be finite, got {list(vals)}")
     return vals
+
+
+def sizes(name: str, seq, n: int) -> tuple[int, ...]:
+    """n positive ints (an image or feature size)."""
+    if isinstance(seq, (str, bytes)) or not hasattr(seq, "__len__") or len(seq) != n:
+        raise ValueError(f"{name} must be {n} positive ints, got {seq!r}")
+    return tuple(positive_int(f"{name}[{i}]", v) for i, v in enumerate(seq))
 
 
 def positive_int(name: str, v, allow_zero: bool = False) -> int:

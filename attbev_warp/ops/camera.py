@@ -79,9 +79,13 @@ def frustum_geometry(
     if _mode.reference():
         return frustum_geometry_reference(cam2lidar, camera_intrinsics, img_aug, lidar_aug, image_size, feature_size, dbound)
     b, n = _check_rig(cam2lidar, camera_intrinsics, img_aug, lidar_aug)
+    image_size, feature_size = _checks.sizes("image_size", image_size, 2), _checks.sizes("feature_size", feature_size, 2)
+    dbound = _checks.floats("dbound", dbound, 3)
+    if not (dbound[1] > dbound[0] and dbound[2] > 0):
+        raise ValueError(f"dbound must be (start, stop, step) with stop > start and step > 0, got {list(dbound)}")
     # compiled code makes the axes in its graph (Dynamo would trace through the cache and warn that it does)
     axes = frustum_values if torch.compiler.is_compiling() else _frustum_axes
-    us, vs, ds = axes(tuple(image_size), tuple(feature_size), tuple(dbound), cam2lidar.device)
+    us, vs, ds = axes(image_size, feature_size, dbound, cam2lidar.device)
     geometry = _mode.call(_frustum_geometry_op, us, vs, ds, *_rig_matrices(cam2lidar, camera_intrinsics, img_aug, lidar_aug))
     return geometry.view(b, n, ds.shape[0], vs.shape[0], us.shape[0], 3)
 
@@ -383,7 +387,7 @@ def _bev_pool_plan_op(
     _warp.launch(
         K.frustum_cells,
         total,
-        [geometry.view(total, 3), wp.vec3(lo), wp.vec3(size), wp.vec3i(counts), total // b, int(exact_bevfusion)],
+        [geometry.view(total, 3), wp.vec3(lo), wp.vec3(size), wp.vec3i(counts), total // max(b, 1), int(exact_bevfusion)],
         [cell, kept],
         geometry,
     )
@@ -442,8 +446,8 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
     Returns:
         [B, Z*C, X, Y] (channel z * C + c): out[b, z*C + c, x, y] = sum over the frustum points
         in cell (x, y, z) of depth * feats[..., c]. float16/bfloat16 inputs are read as they are
-        (half the bytes), summed in float32 and returned in their dtype (the backward runs in
-        float32). With one z cell the tensor is in ``torch.channels_last`` memory format (the
+        (half the bytes), summed in float32 and returned in the dtype depth and feats promote to (half
+        for two half inputs; the backward runs in float32). With one z cell the tensor is in ``torch.channels_last`` memory format (the
         kernel writes each cell's C channels as one row); use ``.contiguous()`` for NCHW storage.
         Differentiable in depth and feats; deterministic (fixed sum order, no float atomics) forward
         and backward.
@@ -457,14 +461,14 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
     b, n, d, fh, fw = plan.depth_shape
     if tuple(depth.shape) != (b, n, d, fh, fw):
         raise ValueError(f"depth must be [B, N, D, fH, fW] = {[b, n, d, fh, fw]} (the plan's), got {list(depth.shape)}")
-    if feats.shape[:2] != depth.shape[:2] or feats.shape[3:] != depth.shape[3:]:
-        raise ValueError(f"feats must be [B, N, C, fH, fW] = {[b, n, 'C', fh, fw]}, got {list(feats.shape)}")
+    if feats.shape[:2] != depth.shape[:2] or feats.shape[3:] != depth.shape[3:] or feats.shape[2] == 0:
+        raise ValueError(f"feats must be [B, N, C, fH, fW] = {[b, n, 'C', fh, fw]} with C >= 1, got {list(feats.shape)}")
     b, gz, gx, gy = plan.bev_shape
     # One z cell (BEVFusion): pool cell-major, the threads of a cell writing one coalesced row, and hand the
     # buffer out as the [B, C, X, Y] tensor it is in channels_last memory format (no transposing copy).
     out = _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.pixel_groups, list(plan.bev_shape),
                 gx * gy if gz > 1 else 1)
-    return out if gz > 1 else out.view(b, gx, gy, -1).permute(0, 3, 1, 2)
+    return out if gz > 1 else out.view(b, gx, gy, feats.shape[2]).permute(0, 3, 1, 2)
 
 
 def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: Schedule,
@@ -665,7 +669,7 @@ def points_to_depth(
     for i, p in enumerate(points):
         _checks.points(f"points[{i}]", p)
         _checks.tensor(f"points[{i}]", p, device=dev)
-    h, w = (int(v) for v in image_size)
+    h, w = _checks.sizes("image_size", image_size, 2)
     depth = _mode.call(
         _points_to_depth_op,
         [p if p.dtype == torch.float32 else p.float() for p in points], lidar_aug.float().contiguous(),

@@ -33,6 +33,8 @@ class ChannelPool(NamedTuple):
 
 def _check_map(x) -> None:
     _checks.tensor("x", x, ndim=4, dtypes=_checks.FLOAT_DTYPES)
+    if 0 in x.shape[1:]:  # a mean or max over nothing (B = 0 is fine: an empty batch)
+        raise ValueError(f"x must be [B, C, H, W] with C, H, W >= 1, got shape {list(x.shape)}")
 
 
 def _check_scale(name: str, t, shape: tuple[int, ...], x: Tensor) -> None:

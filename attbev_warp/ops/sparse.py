@@ -255,7 +255,9 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
     """Convolve active sites through a kernel map: ``out[j] = bias + sum_k features[kmap[k, j]] @ weight[:, k].T``.
 
     Args:
-        features: [M_in, Cin] float; weight: [Cout, K, Cin]; kmap: int32 [K, M_out] (-1: no input).
+        features: [M_in, Cin] float; weight: [Cout, K, Cin]; kmap: int32 [K, M_out] (-1: no input), its
+            entries in [-1, M_in) (as :func:`kernel_map` makes them). Checked on CPU (ValueError); not on CUDA,
+            where the check would cost a host sync per layer and an entry past M_in reads outside features.
         bias: optional [Cout] float, added by the GEMM (or the fused kernel) rather than by another pass.
         algorithm: how it is computed; every one sums in a fixed order with no racing additions, so
             outputs and gradients are bit-identical run to run:
@@ -297,6 +299,9 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
         if bias.shape[0] != weight.shape[0]:
             raise ValueError(f"bias must be [Cout] = [{weight.shape[0]}], got {list(bias.shape)}")
     device = features.device.type
+    if device == "cpu" and kmap.numel() and not bool(((kmap >= -1) & (kmap < features.shape[0])).all()):
+        raise ValueError(f"kmap entries must lie in [-1, M_in = {features.shape[0]}), got [{int(kmap.min())}, "
+                         f"{int(kmap.max())}]")
     algorithm = resolve_algorithm(algorithm, device, weight.shape[2], weight.shape[0])
     if torch.is_autocast_enabled(device):  # a custom op is not cast by autocast: take its dtype here
         features = features.to(torch.get_autocast_dtype(device))

@@ -189,6 +189,8 @@ def _voxelize_op(
         lo_b, hi_b = (int(v) for v in torch.aminmax(batch_index))
         if lo_b < 0:
             raise ValueError(f"batch_index must be >= 0, got a minimum of {lo_b}")
+        if hi_b >= 2**31 - 1:  # coords are int32
+            raise ValueError(f"batch_index must be < 2**31 - 1 (coords are int32), got a maximum of {hi_b}")
         batch_size = hi_b + 1
         batch = batch_index.to(torch.int32)
     _checks.packable(g, batch_size)
@@ -354,6 +356,7 @@ def _hard_voxelize_op(
     points: Tensor, voxel_size: List[float], point_cloud_range: List[float], max_points: int, max_voxels: int
 ) -> Tuple[Tensor, Tensor, Tensor]:
     g = _checks.grid(voxel_size, point_cloud_range)
+    _checks.packable(g, 1)  # a cell key (and one past the last) must fit the radix sort's 62 bits
     n, c, dev = points.shape[0], points.shape[1], points.device
     if n == 0:
         return (

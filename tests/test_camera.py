@@ -103,7 +103,7 @@ def test_ray_order_is_camera_column_depth_bin():
 
 @pytest.mark.parametrize("exact", [False, True])
 @pytest.mark.parametrize("b, n, chunk, c", [(1, 2, 2, 4), (2, 3, 2, 8), (2, 3, camera.DEFAULT_CHUNK, 24)])
-def test_bev_pool_matches_lifted_reference(device, b, n, chunk, exact, c):
+def test_bev_pool_matches_lifted_reference(device, b, n, chunk, exact, c, monkeypatch):
     """C = 4 / 8 / 24: one, two and six 4-vectors of channels per feats row."""
     rig = random_rig(b, n)
     geometry = camera.frustum_geometry_reference(*rig, **SMALL).to(device)
@@ -111,8 +111,14 @@ def test_bev_pool_matches_lifted_reference(device, b, n, chunk, exact, c):
     if chunk == 2:  # cells of several chunks (summed through slots) and of one
         assert plan.pool.slots > 0 and (plan.pool.chunk_dest >= 0).any()
     depth, feats = pool_inputs(geometry, c=c, device=device)
-    torch.full((b * c * 40 * 40 * 4,), float("nan"), device=device)  # leave NaNs where the next buffer comes from
-    got = camera.bev_pool(depth, feats, plan)  # its schedule writes every cell: no zero fill
+    # The schedule writes every cell (zeros where no point lands), so the op allocates its output unfilled: make
+    # unfilled float buffers NaN, and a cell the kernels skip shows.
+    assert plan.pool.complete
+    new_empty = torch.Tensor.new_empty
+    monkeypatch.setattr(torch.Tensor, "new_empty", lambda self, *a, **k: (
+        lambda t: t.fill_(float("nan")) if t.is_floating_point() else t)(new_empty(self, *a, **k)))
+    got = camera.bev_pool(depth, feats, plan)
+    monkeypatch.undo()
     want = camera.bev_pool_reference(depth, feats, geometry, **BOUNDS, exact_bevfusion=exact)
     assert got.shape == (b, c, 40, 40) and got.is_contiguous(memory_format=torch.channels_last)  # one z cell
     torch.testing.assert_close(got, want)

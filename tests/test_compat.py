@@ -80,7 +80,8 @@ def test_dynamic_scatter_module_batched_and_grad(device):
         assert torch.equal(got_coors, want_coors) and got_coors.shape[1] == 4
         torch.testing.assert_close(got.detach(), want)
     got.sum().backward()
-    assert feats.grad.sum() == got.numel()  # max: each voxel channel's gradient reaches exactly one point
+    g = feats.grad  # max: each voxel channel's gradient reaches exactly one point, whole (a mean would split it)
+    assert ((g == 0) | (g == 1)).all() and int((g == 1).sum()) == got.numel()
 
 
 def test_dynamic_scatter_bad_input():

@@ -57,7 +57,7 @@ def test_predict_on_the_bundled_frame(preset):
     model = build_model(preset).eval()
     batch = sample.sample_batch(model.cfg.image_size)
     (det,) = model.predict(batch)
-    assert det.boxes.shape[1] == 9 and det.boxes.shape[0] == det.scores.shape[0] == det.labels.shape[0] <= 50
+    assert det.boxes.shape[1] == 9 and 0 < det.boxes.shape[0] == det.scores.shape[0] == det.labels.shape[0] <= 50
     assert ((det.labels >= 0) & (det.labels < 10)).all() and (det.scores >= 0).all() and (det.scores <= 1).all()
     assert (det.boxes[:, 3:6] > 0).all()
 

@@ -124,6 +124,20 @@ def test_mit_checkpoint_names_load():
             name = name.replace(b, a) if ".decoder." in name else name
         mit[name] = value
     assert "heads.object.decoder.0.multihead_attn.in_proj_weight" in mit and "encoders.lidar.backbone.conv_input.0.weight" in mit
+    # Written out, not derived from the tables: a typo in MIT_PREFIXES / MIT_DECODER shows here.
+    from attbev_warp.models.checkpoint import mit_to_mmdet3d
+    for mit_name, ours in (
+        ("heads.object.decoder.0.linear1.weight", "bbox_head.decoder.0.ffn.layers.0.0.weight"),
+        ("heads.object.decoder.0.linear2.bias", "bbox_head.decoder.0.ffn.layers.1.bias"),
+        ("heads.object.decoder.0.self_attn.in_proj_weight", "bbox_head.decoder.0.self_attn.attn.in_proj_weight"),
+        ("heads.object.decoder.0.multihead_attn.out_proj.bias", "bbox_head.decoder.0.cross_attn.attn.out_proj.bias"),
+        ("heads.object.decoder.0.norm3.bias", "bbox_head.decoder.0.norms.2.bias"),
+        ("encoders.camera.vtransform.dtransform.0.weight", "view_transform.dtransform.0.weight"),
+        ("encoders.camera.backbone.patch_embed.projection.weight", "img_backbone.patch_embed.projection.weight"),
+        ("decoder.neck.deblocks.0.0.weight", "pts_neck.deblocks.0.0.weight"),
+        ("fuser.0.weight", "fusion_layer.0.weight"),
+    ):
+        assert mit_to_mmdet3d(mit_name) == ours and ours in src.state_dict(), (mit_name, ours)
     dst = build_model("bevfusion-tiny")
     report = load_bevfusion_checkpoint(dst, mit)
     assert not report.missing and not report.unexpected

@@ -48,20 +48,20 @@ def bev_pool_v2(
     for name, t in (("ranks_depth", ranks_depth), ("ranks_feat", ranks_feat), ("ranks_bev", ranks_bev),
                     ("interval_starts", interval_starts), ("interval_lengths", interval_lengths)):
         _checks.tensor(name, t, ndim=1, dtypes=_checks.INT_DTYPES, device=depth.device)
-    _check_ranks(depth, ranks_depth, ranks_feat, ranks_bev, b * z * y * x, interval_starts, interval_lengths)
+    pixels = depth.shape[0] * depth.shape[1] * depth.shape[3] * depth.shape[4]
+    _check_ranks(depth, ranks_depth, ranks_feat, ranks_bev, pixels, b * z * y * x, interval_starts, interval_lengths)
     i32 = lambda t: t.to(torch.int32).contiguous()  # noqa: E731
     ranks_depth, ranks_feat, ranks_bev = i32(ranks_depth), i32(ranks_feat), i32(ranks_bev)
     interval_starts, interval_lengths = i32(interval_starts), i32(interval_lengths)
     first = interval_starts.long()
     pool = camera.schedule(interval_starts, interval_lengths, ranks_bev[first], camera.DEFAULT_CHUNK,
                            order=camera.ray_order(ranks_depth[first], depth.shape))
-    pixels = depth.shape[0] * depth.shape[1] * depth.shape[3] * depth.shape[4]
     groups = camera.pixel_groups(ranks_depth, ranks_feat, ranks_bev, pixels)
     out = camera._pool(depth, feat.permute(0, 1, 4, 2, 3), ranks_depth, ranks_feat, pool, groups, [b, z, y, x], 1)
     return out.view(b, z, y, x, c).permute(0, 4, 1, 2, 3).contiguous().to(depth.dtype)
 
 
-def _check_ranks(depth, ranks_depth, ranks_feat, ranks_bev, cells, interval_starts, interval_lengths) -> None:
+def _check_ranks(depth, ranks_depth, ranks_feat, ranks_bev, pixels, cells, interval_starts, interval_lengths) -> None:
     """Equal lengths, every index inside its tensor and every interval inside the points: what the kernels read
     unchecked (an index past the end reads or writes outside the buffers). One host sync."""
     k = ranks_depth.shape[0]
@@ -71,7 +71,6 @@ def _check_ranks(depth, ranks_depth, ranks_feat, ranks_bev, cells, interval_star
     if interval_lengths.shape != interval_starts.shape:
         raise ValueError(f"interval_lengths must match interval_starts' shape {list(interval_starts.shape)}, "
                          f"got {list(interval_lengths.shape)}")
-    pixels = depth.shape[0] * depth.shape[1] * depth.shape[3] * depth.shape[4]
     bounds = (("ranks_depth", ranks_depth, depth.numel()), ("ranks_feat", ranks_feat, pixels), ("ranks_bev", ranks_bev, cells))
     checks, names = [], []
     if k:

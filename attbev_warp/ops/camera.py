@@ -447,8 +447,9 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
         [B, Z*C, X, Y] (channel z * C + c): out[b, z*C + c, x, y] = sum over the frustum points
         in cell (x, y, z) of depth * feats[..., c]. float16/bfloat16 inputs are read as they are
         (half the bytes), summed in float32 and returned in the dtype depth and feats promote to (half
-        for two half inputs; the backward runs in float32). With one z cell the tensor is in ``torch.channels_last`` memory format (the
-        kernel writes each cell's C channels as one row); use ``.contiguous()`` for NCHW storage.
+        for two half inputs; the backward runs in float32). With one z cell the tensor is in
+        ``torch.channels_last`` memory format (the kernel writes each cell's C channels as one row); use
+        ``.contiguous()`` for NCHW storage.
         Differentiable in depth and feats; deterministic (fixed sum order, no float atomics) forward
         and backward.
     """

@@ -299,9 +299,10 @@ def sparse_conv(features: Tensor, weight: Tensor, kmap: Tensor, algorithm: str =
         if bias.shape[0] != weight.shape[0]:
             raise ValueError(f"bias must be [Cout] = [{weight.shape[0]}], got {list(bias.shape)}")
     device = features.device.type
-    if device == "cpu" and kmap.numel() and not bool(((kmap >= -1) & (kmap < features.shape[0])).all()):
-        raise ValueError(f"kmap entries must lie in [-1, M_in = {features.shape[0]}), got [{int(kmap.min())}, "
-                         f"{int(kmap.max())}]")
+    if device == "cpu" and kmap.numel():  # one reduction pass: every layer of the CPU encoder comes through here
+        lo, hi = (int(v) for v in torch.aminmax(kmap))
+        if lo < -1 or hi >= features.shape[0]:
+            raise ValueError(f"kmap entries must lie in [-1, M_in = {features.shape[0]}), got [{lo}, {hi}]")
     algorithm = resolve_algorithm(algorithm, device, weight.shape[2], weight.shape[0])
     if torch.is_autocast_enabled(device):  # a custom op is not cast by autocast: take its dtype here
         features = features.to(torch.get_autocast_dtype(device))

@@ -115,8 +115,12 @@ def test_bev_pool_matches_lifted_reference(device, b, n, chunk, exact, c, monkey
     # unfilled float buffers NaN, and a cell the kernels skip shows.
     assert plan.pool.complete
     new_empty = torch.Tensor.new_empty
-    monkeypatch.setattr(torch.Tensor, "new_empty", lambda self, *a, **k: (
-        lambda t: t.fill_(float("nan")) if t.is_floating_point() else t)(new_empty(self, *a, **k)))
+
+    def nan_filled(self, *args, **kwargs):
+        t = new_empty(self, *args, **kwargs)
+        return t.fill_(float("nan")) if t.is_floating_point() else t
+
+    monkeypatch.setattr(torch.Tensor, "new_empty", nan_filled)
     got = camera.bev_pool(depth, feats, plan)
     monkeypatch.undo()
     want = camera.bev_pool_reference(depth, feats, geometry, **BOUNDS, exact_bevfusion=exact)

@@ -37,10 +37,11 @@ def insert_sites(
     table: wp.array[wp.int64],
     values: wp.array[wp.int32],
 ):
-    """table[slot] = key of site tid, values[slot] = tid. Sites are distinct: one writer per slot."""
+    """table[slot] = key of site tid, values[slot] = tid (values filled with INT32_MAX first). A site given twice
+    keeps its lowest row (an atomic min), so even that input maps the same way every run."""
     tid = wp.tid()
     key = site_key(coords[tid, 0], coords[tid, 1], coords[tid, 2], coords[tid, 3], shape)
-    values[hash_insert(key, table)] = tid
+    wp.atomic_min(values, hash_insert(key, table), tid)
 
 
 @wp.func
@@ -140,7 +141,7 @@ def mark_outputs(
     one site all store the same 1: no atomics, deterministic."""
     i, k = wp.tid()
     key = reached_output(in_coords, i, k, out_shape, kernel, stride, padding)
-    if key != EMPTY and key < wp.int64(flags.shape[0]):
+    if key >= wp.int64(0) and key < wp.int64(flags.shape[0]):  # EMPTY, or a negative batch id: no site
         flags[int(key)] = 1
 
 

@@ -5,6 +5,7 @@ import torch
 from torch.nn import functional as F
 
 from attbev_warp.nn.sparse import BEVFusionSparseEncoder, SparseConv3d, SparseTensor, SubMConv3d
+from conftest import requires_cuda
 from test_bev_modules import expected
 from attbev_warp.ops import sparse as sparse_ops
 from attbev_warp.ops.voxelize import unique_keys
@@ -86,6 +87,42 @@ def test_kernel_map_bad_input():
         sparse_ops.output_sites(coords, (4, 4, 4), 3, 2, 1, batch_size=0)
     with pytest.raises(ValueError, match="indices int32"):
         SparseTensor(torch.zeros(3, 2), coords.long(), (4, 4, 4), 1)
+
+
+@pytest.mark.parametrize("batch_size", [None, 2])  # the hash and the dense grid
+def test_output_sites_check_their_coords(device, batch_size):
+    """A batch id outside [0, batch_size) or a site outside the grid raises on both paths (the dense grid wrote a
+    negative batch id's flags before its start and dropped ids >= batch_size, the hash kept them)."""
+    good = torch.tensor([[0, 1, 2, 3], [1, 0, 0, 0], [1, 0, 0, 0]], dtype=torch.int32, device=device)
+    out, _ = sparse_ops.output_sites(good, (4, 4, 4), 3, 2, 1, batch_size)  # a repeated row counts once
+    assert torch.equal(out, sparse_ops.output_sites_reference(good, (4, 4, 4), 3, 2, 1)[0])
+    bad = [([0, 4, 0, 0], r"x must lie in \[0, 4\), got \[0, 4\]"), ([0, 0, 0, -1], r"z must lie in \[0, 4\)"),
+           ([-1, 0, 0, 0], r"batch id must lie in \[0(, 2)?\), got \[-1, 1\]")]
+    if batch_size:
+        bad.append(([2, 0, 0, 0], r"batch id must lie in \[0, 2\), got \[0, 2\]"))
+    for row, match in bad:
+        coords = torch.cat([good, torch.tensor([row], dtype=torch.int32, device=device)])
+        with pytest.raises(ValueError, match="coords: " + match):
+            sparse_ops.output_sites(coords, (4, 4, 4), 3, 2, 1, batch_size)
+
+
+def test_kernel_map_checks_its_inputs_on_cpu():
+    """A site outside the grid would alias another site's key, a repeated one two rows: ValueError on CPU."""
+    coords = torch.tensor([[0, 1, 2, 3], [0, 0, 4, 0]], dtype=torch.int32)
+    with pytest.raises(ValueError, match=r"in_coords: y must lie in \[0, 4\), got \[2, 4\]"):
+        sparse_ops.kernel_map(coords, (4, 4, 4), coords, 3, 1, 1)
+    coords = torch.tensor([[0, 1, 2, 3], [1, 0, 0, 0], [0, 1, 2, 3]], dtype=torch.int32)
+    with pytest.raises(ValueError, match="in_coords: 1 sites appear more than once"):
+        sparse_ops.kernel_map(coords, (4, 4, 4), coords, 3, 1, 1)
+
+
+@requires_cuda
+def test_kernel_map_maps_a_repeated_site_to_its_first_row():
+    """Not checked on CUDA (a host sync per map), but deterministic: the lowest row of a repeated site."""
+    coords = torch.tensor([[0, 1, 2, 3], [1, 0, 0, 0], [0, 1, 2, 3], [1, 0, 0, 0]], dtype=torch.int32, device="cuda")
+    for _ in range(3):
+        kmap = sparse_ops.kernel_map(coords, (4, 4, 4), coords[:2], 1)
+        assert kmap.tolist() == [[0, 1]]
 
 
 def test_sparse_tensor_and_conv_bad_input():
@@ -246,8 +283,6 @@ def test_index_maps_match_their_references(device, shape, kernel, stride, paddin
         m.setattr(sparse_ops, "unique_keys", lambda *a: calls.append(1) or unique_keys(*a))
         assert torch.equal(sparse_ops.output_sites(x.indices, shape, kernel, stride, padding, batch_size=2)[0], ref)
         assert calls == [1]
-    # a batch_size below the batch ids drops the later batches' sites (the dense grid covers batch 0 only)
-    assert torch.equal(sparse_ops.output_sites(x.indices, shape, kernel, stride, padding, batch_size=1)[0], ref[ref[:, 0] == 0])
     for sites in (out, x.indices[: x.indices.shape[0] // 2]):
         kmap = sparse_ops.kernel_map(x.indices, shape, sites, kernel, stride, padding)
         assert torch.equal(kmap, sparse_ops.kernel_map_reference(x.indices, shape, sites, kernel, stride, padding))

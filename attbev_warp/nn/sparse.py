@@ -72,24 +72,8 @@ class SparseTensor:
         self.features, self.indices = features, indices
         self.spatial_shape, self.batch_size = [int(s) for s in spatial_shape], int(batch_size)
         self.indice_dict = {} if indice_dict is None else indice_dict
-        if check and indices.shape[0]:
-            self._check_indices()
-
-    def _check_indices(self) -> None:
-        i = self.indices.long()
-        x, y, z = self.spatial_shape
-        keys = torch.sort(((i[:, 0] * x + i[:, 1]) * y + i[:, 2]) * z + i[:, 3]).values
-        # one host sync for the bounds and the repeated sites (keys are only meaningful inside the bounds)
-        stats = torch.cat([self.indices.amin(0), self.indices.amax(0),
-                           (keys[1:] == keys[:-1]).sum().view(1).to(self.indices.dtype)]).tolist()
-        lo, hi, repeats = stats[:4], stats[4:8], stats[8]
-        limits = [self.batch_size, *self.spatial_shape]
-        for axis, name in enumerate(("batch id", "x", "y", "z")):
-            if lo[axis] < 0 or hi[axis] >= limits[axis]:
-                raise ValueError(f"indices: {name} must lie in [0, {limits[axis]}), got [{lo[axis]}, {hi[axis]}] "
-                                 f"(spatial_shape {self.spatial_shape}, batch_size {self.batch_size})")
-        if repeats:
-            raise ValueError(f"indices: {repeats} sites appear more than once (rows must be distinct)")
+        if check:
+            sparse_ops.check_sites("indices", indices, self.spatial_shape, self.batch_size)
 
     def replace_feature(self, features: Tensor) -> "SparseTensor":
         return SparseTensor(features, self.indices, self.spatial_shape, self.batch_size, self.indice_dict, check=False)

@@ -42,11 +42,36 @@ def _check_coords(coords) -> None:
         raise ValueError(f"coords must be int32 [M, 4] (b, x, y, z), got {tuple(coords.shape)}")
 
 
+def check_sites(name: str, coords: Tensor, spatial_shape: Sequence[int], batch_size: int | None = None,
+                distinct: bool = True) -> None:
+    """Raise ValueError unless ``coords`` (int32 [M, 4], (b, x, y, z)) has batch ids in [0, batch_size) (>= 0
+    when None), x, y, z inside ``spatial_shape`` and, with ``distinct``, no site twice. One host sync (and a sort
+    for ``distinct``)."""
+    if not coords.shape[0]:
+        return
+    stats = [coords.amin(0), coords.amax(0)]
+    if distinct:
+        keys = torch.sort(_site_keys(coords[:, 0].long(), coords[:, 1:].long(), spatial_shape)).values
+        stats.append((keys[1:] == keys[:-1]).sum().view(1).to(coords.dtype))
+    stats = torch.cat(stats).tolist()
+    limits = [batch_size, *spatial_shape]
+    for axis, what in enumerate(("batch id", "x", "y", "z")):
+        lo, hi = stats[axis], stats[4 + axis]
+        if lo < 0 or (limits[axis] is not None and hi >= limits[axis]):
+            bound = "" if limits[axis] is None else f", {limits[axis]}"
+            raise ValueError(f"{name}: {what} must lie in [0{bound}), got [{lo}, {hi}] "
+                             f"(spatial_shape {list(spatial_shape)}, batch_size {batch_size})")
+    if distinct and stats[8]:  # keys are only meaningful inside the bounds: counted after them
+        raise ValueError(f"{name}: {stats[8]} sites appear more than once (rows must be distinct)")
+
+
 def output_sites(coords: Tensor, spatial_shape: Sequence[int], kernel_size, stride, padding,
                  batch_size: int | None = None) -> tuple[Tensor, List[int]]:
     """Output sites of a (non-submanifold) sparse convolution: every in-grid site some active input reaches.
 
-    With ``batch_size`` (coords' batch ids must lie below it) and an output grid of at most DENSE_SITES_MAX_CELLS
+    ``coords``: int32 [M, 4] (b, x, y, z), batch ids in [0, batch_size) (>= 0 without ``batch_size``), x, y, z
+    inside ``spatial_shape``; a repeated row counts once. Checked (ValueError; the op syncs with the host for
+    its output size anyway). With ``batch_size`` and an output grid of at most DENSE_SITES_MAX_CELLS
     cells over the batch and DENSE_SITES_PER_CANDIDATE per candidate (input x offset), the sites are flagged on
     that dense grid and compacted in order (a scan: no hash, no sort); otherwise the candidates are deduplicated
     by the Warp hash and sorted.
@@ -61,6 +86,7 @@ def output_sites(coords: Tensor, spatial_shape: Sequence[int], kernel_size, stri
     cells = (batch_size or 0) * math.prod(out_shape)
     if batch_size is not None and batch_size < 1:
         raise ValueError(f"batch_size must be >= 1 or None, got {batch_size}")
+    check_sites("coords", coords, spatial_shape, batch_size, distinct=False)
     # the grid's fill, scan and compaction cost ~ its cells; the hash's ~ the candidates (inputs x taps)
     dense = 0 < cells <= min(DENSE_SITES_MAX_CELLS, DENSE_SITES_PER_CANDIDATE * coords.shape[0] * math.prod(k))
     sites = _mode.call(_output_sites_op, coords.contiguous(), out_shape, k, s, p, batch_size if dense else 0)
@@ -105,7 +131,12 @@ def _(coords, out_shape, kernel, stride, padding, dense_batches):
 def kernel_map(
     in_coords: Tensor, in_shape: Sequence[int], out_coords: Tensor, kernel_size, stride=1, padding=0
 ) -> Tensor:
-    """int32 [K, M_out]: input site of each (offset, output site), -1 where none is active (see module doc)."""
+    """int32 [K, M_out]: input site of each (offset, output site), -1 where none is active (see module doc).
+
+    ``in_coords``: int32 [M_in, 4] (b, x, y, z), distinct sites with batch ids >= 0 inside ``in_shape``; checked
+    on CPU (ValueError), not on CUDA (a host sync per map), where a site outside the grid aliases another and a
+    repeated site maps to its first row. ``out_coords``: int32 [M_out, 4], any sites.
+    """
     if _mode.reference():
         return kernel_map_reference(in_coords, in_shape, out_coords, kernel_size, stride, padding)
     _check_coords(in_coords)
@@ -113,6 +144,8 @@ def kernel_map(
     if out_coords.device != in_coords.device:
         raise ValueError(f"out_coords is on {out_coords.device} but in_coords is on {in_coords.device}")
     k, s, p = _triple("kernel_size", kernel_size, 1), _triple("stride", stride, 1), _triple("padding", padding, 0)
+    if in_coords.device.type == "cpu":  # distinct: the op counts the hash table's keys (no sort)
+        check_sites("in_coords", in_coords, in_shape, distinct=False)
     return _mode.call(_kernel_map_op, in_coords.contiguous(), out_coords.contiguous(), list(in_shape), k, s, p)
 
 
@@ -123,10 +156,12 @@ def _kernel_map_op(
     n, m, taps = in_coords.shape[0], out_coords.shape[0], kernel[0] * kernel[1] * kernel[2]
     dev = in_coords.device
     table = torch.full((_next_pow2(2 * max(n, 1)),), -1, dtype=torch.int64, device=dev)  # load <= 0.5
-    values = torch.empty(table.shape[0], dtype=torch.int32, device=dev)
+    values = torch.full_like(table, torch.iinfo(torch.int32).max, dtype=torch.int32)
     kmap = torch.empty((taps, m), dtype=torch.int32, device=dev)
     shape = wp.vec3i(in_shape)
     _warp.launch(K.insert_sites, n, [in_coords, shape], [table, values], in_coords)
+    if dev.type == "cpu" and n and (repeats := n - int((table != -1).sum())):
+        raise ValueError(f"in_coords: {repeats} sites appear more than once (rows must be distinct)")
     _warp.launch(
         K.query_kernel_map,
         (taps, m),

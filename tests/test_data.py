@@ -96,13 +96,30 @@ def test_nuscenes_dataset_on_synthetic(tmp_path):
     assert item["images"].shape == (6, 3, 64, 176) and item["points"].shape[1] == 5
     # 10 tracks + the far car; the car with no points is dropped.
     assert item["gt_boxes"].shape == (11, 9) and sorted(set(item["gt_labels"].tolist())) == list(range(10))
-    # GT centres seen by CAM_FRONT project where the LiDAR -> image matrix says, inside the image.
-    centres = item["gt_boxes"][:, :3].astype(np.float64)
-    centres[:, 2] += item["gt_boxes"][:, 5] / 2
-    q = (item["lidar2image"][0] @ np.c_[centres, np.ones(len(centres))].T).T
-    front = q[:, 2] > 1
-    uv = q[front, :2] / q[front, 2:3]
-    assert front.any() and ((uv >= 0) & (uv < [1600, 900])).all(axis=1).any()
+    # Every camera's matrices against the devkit's own boxes in that camera's frame: each GT box (gravity centre,
+    # heading) mapped LiDAR -> camera by the item equals one devkit box, and lidar2image = intrinsics @ lidar2cam.
+    from nuscenes.utils.geometry_utils import BoxVisibility
+    from attbev_warp.data.nuscenes import CAMERAS
+
+    sample = ds.samples[3]
+    centres = np.c_[item["gt_boxes"][:, :2], item["gt_boxes"][:, 2] + item["gt_boxes"][:, 5] / 2, np.ones(11)]
+    heading = np.c_[np.cos(item["gt_boxes"][:, 6]), np.sin(item["gt_boxes"][:, 6]), np.zeros(11)]
+    seen = 0
+    for c, cam in enumerate(CAMERAS):
+        lidar2cam = np.linalg.inv(item["camera2lidar"][c])
+        np.testing.assert_allclose(item["lidar2image"][c], item["camera_intrinsics"][c] @ lidar2cam, atol=1e-9)
+        _, boxes, intrinsic = ds.nusc.get_sample_data(sample["data"][cam], box_vis_level=BoxVisibility.NONE)
+        np.testing.assert_allclose(item["camera_intrinsics"][c][:3, :3], intrinsic)
+        ref_centres = np.stack([b.center for b in boxes])
+        ref_heading = np.stack([b.orientation.rotation_matrix[:, 0] for b in boxes])
+        got = (lidar2cam @ centres.T).T[:, :3]
+        match = np.linalg.norm(got[:, None] - ref_centres[None], axis=-1).argmin(1)
+        np.testing.assert_allclose(got, ref_centres[match], atol=1e-4)
+        np.testing.assert_allclose(heading @ lidar2cam[:3, :3].T, ref_heading[match], atol=1e-5)
+        q = (item["lidar2image"][c] @ centres.T).T
+        uv = q[:, :2] / q[:, 2:3]
+        seen += ((q[:, 2] > 1) & (uv >= 0).all(1) & (uv < [1600, 900]).all(1)).sum()
+    assert seen >= 11  # every box is in front of some camera, inside its image
     with pytest.raises(ValueError, match="unknown split"):
         NuScenesDataset(root, "v1.0-mini", "nope")
 

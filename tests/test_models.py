@@ -29,11 +29,28 @@ def test_bevfusion_parameter_count():
 
 @pytest.mark.parametrize("preset", ["bevfusion", "attbev"])
 def test_full_presets_predict_on_cpu(preset):
-    """Full size on the real frame (hard voxelization + ConvFuser; dynamic + CBAM): 200 finite boxes."""
+    """Full size on the real frame (hard voxelization + ConvFuser; dynamic + CBAM): every stage's output has the
+    public model's shape, the LiDAR BEV is active exactly around the occupied voxel columns (in [B, C, X, Y]
+    order: the map transposed is not) and the 200 boxes are finite and inside the point-cloud range."""
     torch.manual_seed(0)
     model = build_model(preset).eval()
+    seen = {}
+    for name in ("view_transform", "pts_voxel_encoder", "pts_middle_encoder", "fusion_layer", "pts_neck"):
+        getattr(model, name).register_forward_hook(lambda m, i, out, name=name: seen.__setitem__(name, out))
     (det,) = model.predict(sample.sample_batch(model.cfg.image_size))
+    shapes = {k: tuple(v.shape) for k, v in seen.items() if k != "pts_voxel_encoder"}
+    assert shapes == {"view_transform": (1, 80, 180, 180), "pts_middle_encoder": (1, 256, 180, 180),
+                      "fusion_layer": (1, 256, 180, 180), "pts_neck": (1, 512, 180, 180)}
+    assert (seen["view_transform"] != 0).any(1).float().mean() > 0.2  # the six cameras cover the BEV ring
+    _, coords = seen["pts_voxel_encoder"]
+    occupied = torch.zeros(1, 1, 180, 180)
+    occupied[0, 0, coords[:, 1].long() // 8, coords[:, 2].long() // 8] = 1  # (b, x, y, z), 8x down to the BEV
+    reach = torch.nn.functional.max_pool2d(occupied, 3, 1, 1)[0, 0] > 0  # a stride-2 layer reaches 1 cell further
+    active = (seen["pts_middle_encoder"][0] != 0).any(0)
+    assert not (active & ~reach).any() and (active & ~reach.T).sum() > 1000
+    assert (active & (occupied[0, 0] > 0)).sum() > 0.9 * occupied.sum()
     assert det.boxes.shape == (model.cfg.num_proposals, 9) and torch.isfinite(det.boxes).all()
+    assert (det.boxes[:, :2].abs() <= 54).all() and (det.boxes[:, 3:6] > 0).all()
     assert ((det.labels >= 0) & (det.labels < 10)).all() and ((det.scores >= 0) & (det.scores <= 1)).all()
 
 

@@ -5,7 +5,8 @@
 0.5 s apart. Each scene has one track per detection class, moving or parked as its attribute says
 (so GT velocities exist), plus filter probes the devkit drops: a car with no LiDAR points and a
 car beyond the class range. The ego is parked at a non-trivial global pose and the LiDAR has a
-non-trivial mounting, so frame conversions are exercised. LiDAR files (``.pcd.bin``: ground points
+non-trivial mounting, and each camera fires a few ms after the LiDAR with the ego a few cm further on (its own
+ego pose, as in nuScenes), so frame conversions are exercised. LiDAR files (``.pcd.bin``: ground points
 and points inside every box), six 1600 x 900 camera images per sample (grey, each box drawn as
 its projected 2-D hull) and a tiny map PNG are written too.
 """
@@ -46,6 +47,10 @@ LIDAR_YAW = np.pi / 2  # nuScenes' LIDAR_TOP is mounted about 90 degrees from th
 CAMERA_HEADINGS = {"CAM_FRONT": 0, "CAM_FRONT_RIGHT": -55, "CAM_FRONT_LEFT": 55, "CAM_BACK": 180,
                    "CAM_BACK_LEFT": 110, "CAM_BACK_RIGHT": -110}
 CAMERA_TRANSLATION = (1.0, 0.0, 1.5)
+# Where the ego is, in its LiDAR-time frame, when each camera fires (nuScenes' cameras fire up to ~40 ms apart on a
+# moving car, each sample_data with its own ego pose): LiDAR -> camera must go through the camera's own pose.
+CAMERA_DELAY_US = 8_000
+CAMERA_EGO_SHIFT = 0.05  # metres along ego x per camera in firing order (CAMERA_HEADINGS' order)
 IMAGE_SIZE = (1600, 900)
 INTRINSIC = ((1266.0, 0.0, 800.0), (0.0, 1266.0, 450.0), (0.0, 0.0, 1.0))
 # Camera axes (x right, y down, z forward) in the ego frame of a camera looking along ego x.
@@ -194,14 +199,18 @@ def build_synthetic_nuscenes(root: str | Path, seed: int = 0) -> Path:
                 "prev": _token("sample_data", scene, i - 1) if i else "",
                 "next": _token("sample_data", scene, i + 1) if i + 1 < SAMPLES_PER_SCENE else "",
             })
-            for channel in CAMERA_HEADINGS:
-                image = f"samples/{channel}/{scene}__{channel}__{t_us}.jpg"
-                _render(root / image, drawn, channel)
+            for c, channel in enumerate(CAMERA_HEADINGS):
+                t_cam, shift = t_us + (c + 1) * CAMERA_DELAY_US, np.array([(c + 1) * CAMERA_EGO_SHIFT, 0.0, 0.0])
+                cam_pose = _token("ego_pose", scene, channel, i)
+                tables["ego_pose"].append({"token": cam_pose, "translation": [float(v) for v in ego_rot @ shift + ego_t],
+                                           "rotation": _quat_z(EGO_YAW), "timestamp": t_cam})
+                image = f"samples/{channel}/{scene}__{channel}__{t_cam}.jpg"
+                _render(root / image, [(centre - shift, *rest) for centre, *rest in drawn], channel)
                 tables["sample_data"].append({
-                    "token": _token("sample_data", scene, channel, i), "sample_token": sample, "ego_pose_token": pose,
+                    "token": _token("sample_data", scene, channel, i), "sample_token": sample, "ego_pose_token": cam_pose,
                     "calibrated_sensor_token": _token("calibrated_sensor", channel), "is_key_frame": True,
                     "filename": image, "fileformat": "jpg", "width": IMAGE_SIZE[0], "height": IMAGE_SIZE[1],
-                    "timestamp": t_us, "prev": _token("sample_data", scene, channel, i - 1) if i else "",
+                    "timestamp": t_cam, "prev": _token("sample_data", scene, channel, i - 1) if i else "",
                     "next": _token("sample_data", scene, channel, i + 1) if i + 1 < SAMPLES_PER_SCENE else "",
                 })
     _png(root / "maps" / "synthetic.png")
@@ -212,7 +221,7 @@ def build_synthetic_nuscenes(root: str | Path, seed: int = 0) -> Path:
 
 
 def lidar_poses() -> tuple[np.ndarray, np.ndarray]:
-    """(lidar2ego, ego2global) 4x4 of every synthetic sample (one rig, the ego parked)."""
+    """(lidar2ego, ego2global at the LiDAR time) 4x4 of every synthetic sample (one rig, the ego parked there)."""
     l2e, e2g = np.eye(4), np.eye(4)
     l2e[:3, :3], l2e[:3, 3] = _rot_z(LIDAR_YAW), LIDAR_TRANSLATION
     e2g[:3, :3], e2g[:3, 3] = _rot_z(EGO_YAW), EGO_TRANSLATION

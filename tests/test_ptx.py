@@ -1,0 +1,31 @@
+"""The hot loops' memory accesses as the GPU will run them, checked without a GPU: Warp compiles the kernel
+modules to PTX with NVRTC (no driver needed), so CI sees if a native snippet of kernels/common.py stops being one
+vector instruction (the forward of bev_pool paid ~60 instructions a point and 4 channels before them)."""
+
+import pytest
+import warp as wp
+
+from attbev_warp.bench.ptx import global_ops, kernel_ptx
+
+
+def _nvrtc_sm90() -> bool:
+    wp.init()
+    from warp._src.context import runtime  # no public query; a Warp without it skips the test
+
+    return 90 in getattr(runtime, "nvrtc_supported_archs", ())
+
+
+pytestmark = pytest.mark.skipif(not _nvrtc_sm90(), reason="Warp's NVRTC cannot compile for sm_90 here")
+
+
+def test_bev_pool_forward_reads_feature_rows_as_vectors():
+    """Each overload's unrolled 4-point loop loads its 4 feature rows with one vector load each (16 bytes for
+    float32, 8 for float16 and bfloat16) through the read-only cache; 16 loads in all with the 4 depth values and
+    the 8 ranks."""
+    overloads = {o.array_types[-1]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward")}
+    want = {"wp::vec_t<4, wp::float32>": "ld.global.nc.v4.s32", "wp::vec_t<4, wp::float16>": "ld.global.nc.v2.s32",
+            "wp::vec_t<4, wp::bfloat16>": "ld.global.nc.v2.s32"}
+    assert set(want) <= set(overloads), sorted(overloads)
+    for vec, load in want.items():
+        loops = [global_ops(ins, "ld.global") for ins in overloads[vec].blocks.values()]
+        assert any(c[load] == 4 and sum(c.values()) == 16 for c in loops), (vec, loops)

@@ -59,10 +59,8 @@ def grid(voxel_size: Sequence[float], point_cloud_range: Sequence[float]) -> Gri
 
 @functools.lru_cache(maxsize=64)  # a detector asks for the same few geometries on every call
 def _grid(vs: tuple[float, ...], pcr: tuple[float, ...]) -> Grid:
-    if any(not (v > 0.0) or not math.isfinite(v) for v in vs):
-        raise ValueError(f"voxel_size must be 3 positive finite numbers (x, y, z), got {list(vs)}")
-    if any(not math.isfinite(v) for v in pcr):
-        raise ValueError(f"point_cloud_range must be finite, got {list(pcr)}")
+    if any(not (v > 0.0) for v in vs):  # finite: floats() checked that
+        raise ValueError(f"voxel_size must be 3 positive numbers (x, y, z), got {list(vs)}")
     lo, hi = np.float32(pcr[:3]), np.float32(pcr[3:])
     if np.any(lo >= hi):
         raise ValueError(
@@ -95,6 +93,14 @@ def floats(name: str, seq, n: int) -> tuple[float, ...]:
         raise ValueError(f"{name} must have {n} numbers, got {len(vals)}")
     if not all(math.isfinite(v) for v in vals):
         raise ValueError(f"{name} must be finite, got {list(vals)}")
+    return vals
+
+
+def span(name: str, seq) -> tuple[float, ...]:
+    """(start, stop, step) of a range of bins (a BEV axis bound, the depth bins): stop > start, step > 0."""
+    vals = floats(name, seq, 3)
+    if not (vals[2] > 0 and vals[1] > vals[0]):
+        raise ValueError(f"{name} must be (start, stop, step) with stop > start and step > 0, got {list(vals)}")
     return vals
 
 

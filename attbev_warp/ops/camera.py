@@ -80,9 +80,7 @@ def frustum_geometry(
         return frustum_geometry_reference(cam2lidar, camera_intrinsics, img_aug, lidar_aug, image_size, feature_size, dbound)
     b, n = _check_rig(cam2lidar, camera_intrinsics, img_aug, lidar_aug)
     image_size, feature_size = _checks.sizes("image_size", image_size, 2), _checks.sizes("feature_size", feature_size, 2)
-    dbound = _checks.floats("dbound", dbound, 3)
-    if not (dbound[1] > dbound[0] and dbound[2] > 0):
-        raise ValueError(f"dbound must be (start, stop, step) with stop > start and step > 0, got {list(dbound)}")
+    dbound = _checks.span("dbound", dbound)
     # compiled code makes the axes in its graph (Dynamo would trace through the cache and warn that it does)
     axes = frustum_values if torch.compiler.is_compiling() else _frustum_axes
     us, vs, ds = axes(image_size, feature_size, dbound, cam2lidar.device)
@@ -342,9 +340,7 @@ def ray_order(ranks_depth: Tensor, depth_shape: Sequence[int]) -> Tensor:
 def _bev_grid(xbound, ybound, zbound) -> tuple[List[float], List[float], List[int]]:
     lo, size, counts = [], [], []
     for name, bound in (("xbound", xbound), ("ybound", ybound), ("zbound", zbound)):
-        vals = _checks.floats(name, bound, 3)
-        if not (vals[2] > 0 and vals[1] > vals[0]):
-            raise ValueError(f"{name} must be (lo, hi, size) with hi > lo and size > 0, got {list(vals)}")
+        vals = _checks.span(name, bound)
         lo.append(vals[0])
         size.append(vals[2])
         counts.append(max(int(round((vals[1] - vals[0]) / vals[2])), 1))

@@ -94,6 +94,38 @@ for _v in VEC4_TYPES.values():  # one overload per vector type and array rank
     def store_vector(a: wp.array2d[_v], i: int, j: int, v: _v): ...  # noqa: F811
 
 
+def _store_four_snippet(index: str) -> str:
+    return f"""
+    auto p = a.data + {_OFFSET[index]};
+#if defined(__CUDA_ARCH__)
+    if constexpr (sizeof(v) == 16) {{
+        int4 bits;
+        memcpy(&bits, &v, 16);
+        *reinterpret_cast<int4*>(p) = bits;
+    }} else if constexpr (sizeof(v) == 8) {{
+        int2 bits;
+        memcpy(&bits, &v, 8);
+        *reinterpret_cast<int2*>(p) = bits;
+    }} else {{
+        for (int k = 0; k < 4; ++k) p[k] = v[k];
+    }}
+#else
+    for (int k = 0; k < 4; ++k) p[k] = v[k];
+#endif
+"""
+
+
+for _t, _v in ((t, VEC4_TYPES[t]) for t in (wp.float16, wp.bfloat16, wp.float32, wp.float64)):
+    # store_four: the 4 consecutive items from a[i] (or a[i, j]) on, from a 4-vector, with one 8- or 16-byte store
+    # on CUDA (four 4-byte stores cost bev_pool_forward ~25% on the H100); a[i] must be aligned to the vector's size
+
+    @wp.func_native(_store_four_snippet("i"))
+    def store_four(a: wp.array[_t], i: int, v: _v): ...
+
+    @wp.func_native(_store_four_snippet("i, j"))
+    def store_four(a: wp.array2d[_t], i: int, j: int, v: _v): ...  # noqa: F811
+
+
 for _t in (wp.int32, wp.int64, wp.float16, wp.bfloat16, wp.float32, wp.float64):
 
     @wp.func_native(f"return a.data[{_OFFSET['i']}];")

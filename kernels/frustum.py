@@ -17,7 +17,7 @@ from typing import Any
 
 import warp as wp
 
-from .common import DATA_ACCUMULATOR_TYPES, VEC4_TYPES, load_item, load_vector, warp_sum
+from .common import DATA_ACCUMULATOR_TYPES, VEC4_TYPES, load_item, load_vector, store_four, warp_sum
 
 # Backward kernels are written out; Warp's adjoints are never generated.
 wp.set_module_options({"enable_backward": False})
@@ -309,10 +309,15 @@ def store_chunk(acc: Any, dest: int, c: int, channels: int, inner: int, out: wp.
     """Channels c..c+3 (those < channels) of a chunk's sum go to its run's item (dest >= 0, in out's dtype) or,
     for a run of several chunks, to its slot -1 - dest (the accumulator dtype)."""
     n = wp.min(channels - c, 4)
-    if dest >= 0:
+    whole = channels % 4 == 0  # rows of whole 4-vectors: c and each row start are multiples of 4, so aligned
+    if dest >= 0 and inner == 1 and whole:  # cell-major: the 4 channels are adjacent (no layout division)
+        store_four(out, dest * channels + c, wp.vector(acc, dtype=out.dtype))
+    elif dest >= 0:
         o = split_offset(dest, inner, channels) + c * inner
         for i in range(n):
             out[o + i * inner] = out.dtype(acc[i])
+    elif whole:
+        store_four(partial, -1 - dest, c, acc)
     else:
         for i in range(n):
             partial[-1 - dest, c + i] = acc[i]

@@ -2,6 +2,8 @@
 modules to PTX with NVRTC (no driver needed), so CI sees if a native snippet of kernels/common.py stops being one
 vector instruction (the forward of bev_pool paid ~60 instructions a point and 4 channels before them)."""
 
+from collections import Counter
+
 import pytest
 import warp as wp
 
@@ -29,3 +31,14 @@ def test_bev_pool_forward_reads_feature_rows_as_vectors():
     for vec, load in want.items():
         loops = [global_ops(ins, "ld.global") for ins in overloads[vec].blocks.values()]
         assert any(c[load] == 4 and sum(c.values()) == 16 for c in loops), (vec, loops)
+
+
+def test_bev_pool_forward_stores_cell_major_rows_as_vectors():
+    """A chunk's 4 channels go out with one store on the cell-major path (store_four): 16 bytes for float32
+    outputs, 8 for float16 / bfloat16 outputs; the partial sums (float32) with one 16-byte store."""
+    overloads = {o.array_types[-1]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward")}
+    for vec, store in (("wp::vec_t<4, wp::float32>", "st.global.v4.f32"), ("wp::vec_t<4, wp::float16>", "st.global.v4.u16"),
+                       ("wp::vec_t<4, wp::bfloat16>", "st.global.v4.u16")):
+        stores = sum((global_ops(ins, "st.global") for ins in overloads[vec].blocks.values()), start=Counter())
+        want = 2 if vec.endswith("float32>") else 1
+        assert stores[store] == want and stores["st.global.v4.f32"] >= 1, (vec, stores)

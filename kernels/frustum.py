@@ -305,18 +305,28 @@ def split_offset(index: int, inner: int, channels: int) -> int:
 
 
 @wp.func
+def store_row_part(v: Any, row: int, c: int, channels: int, a: wp.array[Any]):
+    """Channels c..c+3 (those < channels) of row ``row`` of a [rows, channels] array: one 8- / 16-byte store
+    where the rows are whole 4-vectors (then aligned), else item by item."""
+    if channels % 4 == 0:
+        store_four(a, row * channels + c, v)
+    else:
+        for i in range(wp.min(channels - c, 4)):
+            a[row * channels + c + i] = v[i]
+
+
+@wp.func
 def store_chunk(acc: Any, dest: int, c: int, channels: int, inner: int, out: wp.array[Any], partial: wp.array2d[Any]):
     """Channels c..c+3 (those < channels) of a chunk's sum go to its run's item (dest >= 0, in out's dtype) or,
     for a run of several chunks, to its slot -1 - dest (the accumulator dtype)."""
     n = wp.min(channels - c, 4)
-    whole = channels % 4 == 0  # rows of whole 4-vectors: c and each row start are multiples of 4, so aligned
-    if dest >= 0 and inner == 1 and whole:  # cell-major: the 4 channels are adjacent (no layout division)
-        store_four(out, dest * channels + c, wp.vector(acc, dtype=out.dtype))
+    if dest >= 0 and inner == 1:  # cell-major: the item's channels are one row (no layout division)
+        store_row_part(wp.vector(acc, dtype=out.dtype), dest, c, channels, out)
     elif dest >= 0:
         o = split_offset(dest, inner, channels) + c * inner
         for i in range(n):
             out[o + i * inner] = out.dtype(acc[i])
-    elif whole:
+    elif channels % 4 == 0:  # rows of whole 4-vectors: aligned
         store_four(partial, -1 - dest, c, acc)
     else:
         for i in range(n):
@@ -504,9 +514,7 @@ def bev_pool_backward_feats(
         b, d = load_item(pixel_ranks_bev, t), load_item(pixel_ranks_depth, t)
         acc += load_vector(grad_out, b * c4 + g) * load_item(depth, d)
         t += 1
-    c = g * 4
-    for i in range(wp.min(channels - c, 4)):
-        grad_feats[q * channels + c + i] = acc[i]
+    store_row_part(acc, q, g * 4, channels, grad_feats)
 
 
 @wp.func
@@ -570,9 +578,7 @@ def bev_pool_backward_warp(
             grad_depth[d] = s
         t += 1
     if lane < c4:
-        c = g * 4
-        for i in range(wp.min(channels - c, 4)):
-            grad_feats[q * channels + c + i] = acc[i]
+        store_row_part(acc, q, g * 4, channels, grad_feats)
 
 
 @wp.func

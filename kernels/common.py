@@ -55,7 +55,8 @@ def _load_snippet(index: str) -> str:
 """
 
 
-def _store_snippet(index: str) -> str:
+def _store_snippet(index: str, element_wise: str = "*p = v;") -> str:
+    """v stored at a's element (i) or (i, j); ``element_wise``: the C++ that stores it without a vector store."""
     return f"""
     auto p = a.data + {_OFFSET[index]};
 #if defined(__CUDA_ARCH__)
@@ -68,10 +69,10 @@ def _store_snippet(index: str) -> str:
         memcpy(&bits, &v, 8);
         *reinterpret_cast<int2*>(p) = bits;
     }} else {{
-        *p = v;
+        {element_wise}
     }}
 #else
-    *p = v;
+    {element_wise}
 #endif
 """
 
@@ -94,35 +95,17 @@ for _v in VEC4_TYPES.values():  # one overload per vector type and array rank
     def store_vector(a: wp.array2d[_v], i: int, j: int, v: _v): ...  # noqa: F811
 
 
-def _store_four_snippet(index: str) -> str:
-    return f"""
-    auto p = a.data + {_OFFSET[index]};
-#if defined(__CUDA_ARCH__)
-    if constexpr (sizeof(v) == 16) {{
-        int4 bits;
-        memcpy(&bits, &v, 16);
-        *reinterpret_cast<int4*>(p) = bits;
-    }} else if constexpr (sizeof(v) == 8) {{
-        int2 bits;
-        memcpy(&bits, &v, 8);
-        *reinterpret_cast<int2*>(p) = bits;
-    }} else {{
-        for (int k = 0; k < 4; ++k) p[k] = v[k];
-    }}
-#else
-    for (int k = 0; k < 4; ++k) p[k] = v[k];
-#endif
-"""
-
+_FOUR_ITEMS = "for (int k = 0; k < 4; ++k) p[k] = v[k];"  # a 4-vector into 4 scalar items
 
 for _t, _v in ((t, VEC4_TYPES[t]) for t in (wp.float16, wp.bfloat16, wp.float32, wp.float64)):
     # store_four: the 4 consecutive items from a[i] (or a[i, j]) on, from a 4-vector, with one 8- or 16-byte store
-    # on CUDA (four 4-byte stores cost bev_pool_forward ~25% on the H100); a[i] must be aligned to the vector's size
+    # on CUDA; a[i] must be aligned to the vector's size. (bev_pool_forward's store path with four 4-byte stores took
+    # 23 us more than with one 16-byte store on the H100: RESULTS.md, 2026-12-14.)
 
-    @wp.func_native(_store_four_snippet("i"))
+    @wp.func_native(_store_snippet("i", _FOUR_ITEMS))
     def store_four(a: wp.array[_t], i: int, v: _v): ...
 
-    @wp.func_native(_store_four_snippet("i, j"))
+    @wp.func_native(_store_snippet("i, j", _FOUR_ITEMS))
     def store_four(a: wp.array2d[_t], i: int, j: int, v: _v): ...  # noqa: F811
 
 

@@ -20,25 +20,29 @@ def _nvrtc_sm90() -> bool:
 pytestmark = pytest.mark.skipif(not _nvrtc_sm90(), reason="Warp's NVRTC cannot compile for sm_90 here")
 
 
-def test_bev_pool_forward_reads_feature_rows_as_vectors():
+@pytest.fixture(scope="module")
+def forward_overloads():
+    """bev_pool_forward's overloads by their feature vector type, compiled once for the module's tests."""
+    return {o.array_types[-1]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward")}
+
+
+def test_bev_pool_forward_reads_feature_rows_as_vectors(forward_overloads):
     """Each overload's unrolled 4-point loop loads its 4 feature rows with one vector load each (16 bytes for
     float32, 8 for float16 and bfloat16) through the read-only cache; 16 loads in all with the 4 depth values and
     the 8 ranks."""
-    overloads = {o.array_types[-1]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward")}
     want = {"wp::vec_t<4, wp::float32>": "ld.global.nc.v4.s32", "wp::vec_t<4, wp::float16>": "ld.global.nc.v2.s32",
             "wp::vec_t<4, wp::bfloat16>": "ld.global.nc.v2.s32"}
-    assert set(want) <= set(overloads), sorted(overloads)
+    assert set(want) <= set(forward_overloads), sorted(forward_overloads)
     for vec, load in want.items():
-        loops = [global_ops(ins, "ld.global") for ins in overloads[vec].blocks.values()]
+        loops = [global_ops(ins, "ld.global") for ins in forward_overloads[vec].blocks.values()]
         assert any(c[load] == 4 and sum(c.values()) == 16 for c in loops), (vec, loops)
 
 
-def test_bev_pool_forward_stores_cell_major_rows_as_vectors():
+def test_bev_pool_forward_stores_cell_major_rows_as_vectors(forward_overloads):
     """A chunk's 4 channels go out with one store on the cell-major path (store_four): 16 bytes for float32
     outputs, 8 for float16 / bfloat16 outputs; the partial sums (float32) with one 16-byte store."""
-    overloads = {o.array_types[-1]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward")}
     for vec, store in (("wp::vec_t<4, wp::float32>", "st.global.v4.f32"), ("wp::vec_t<4, wp::float16>", "st.global.v4.u16"),
                        ("wp::vec_t<4, wp::bfloat16>", "st.global.v4.u16")):
-        stores = sum((global_ops(ins, "st.global") for ins in overloads[vec].blocks.values()), start=Counter())
+        stores = sum((global_ops(ins, "st.global") for ins in forward_overloads[vec].blocks.values()), start=Counter())
         want = 2 if vec.endswith("float32>") else 1
         assert stores[store] == want and stores["st.global.v4.f32"] >= 1, (vec, stores)

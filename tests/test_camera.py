@@ -219,6 +219,29 @@ def test_bev_pool_backward_matches_reference_and_is_deterministic(device, chunk,
         torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("feature_size", [(8, 22), (40, 6)])
+def test_bev_pool_any_geometry(device, feature_size):
+    """Frustum points at random spots of a coarse grid (a third out of range), not on rays: every cell holds points
+    of many pixels and depth bins, in several chunks, and a pixel's points scatter over the cells. Forward and
+    backward against the reference."""
+    gen = torch.Generator().manual_seed(7)
+    fh, fw = feature_size
+    geometry = (torch.rand((2, 2, 5, fh, fw, 3), generator=gen, dtype=torch.float64) * 36 - 18) * torch.tensor([1, 1, 0.5])
+    geometry = geometry.to(device)
+    bounds = dict(xbound=(-12.0, 12.0, 8.0), ybound=(-12.0, 12.0, 8.0), zbound=(-10.0, 10.0, 20.0))
+    plan = camera.bev_pool_plan(geometry, **bounds)
+    assert plan.pool.slots > 0 and 0 < plan.ranks_depth.shape[0] < geometry[..., 0].numel()
+    depth, feats = pool_inputs(geometry, c=9, device=device)
+    depth.requires_grad_(True)
+    feats.requires_grad_(True)
+    got = camera.bev_pool(depth, feats, plan)
+    want = camera.bev_pool_reference(depth, feats, geometry, **bounds)
+    torch.testing.assert_close(got, want)
+    grad = torch.randn(got.shape, generator=gen, dtype=torch.float64).to(device)
+    for g, w in zip(torch.autograd.grad(got, (depth, feats), grad), torch.autograd.grad(want, (depth, feats), grad)):
+        torch.testing.assert_close(g, w)
+
+
 def test_all_points_out_of_range_and_non_finite(device):
     geometry = torch.full((1, 1, 2, 2, 2, 3), 500.0, device=device)
     geometry[0, 0, 0, 0, 0] = torch.tensor([math.nan, 0.0, 0.0])

@@ -98,15 +98,12 @@ for _v in VEC4_TYPES.values():  # one overload per vector type and array rank
 _FOUR_ITEMS = "for (int k = 0; k < 4; ++k) p[k] = v[k];"  # a 4-vector into 4 scalar items
 
 for _t, _v in ((t, VEC4_TYPES[t]) for t in (wp.float16, wp.bfloat16, wp.float32, wp.float64)):
-    # store_four: the 4 consecutive items from a[i] (or a[i, j]) on, from a 4-vector, with one 8- or 16-byte store
-    # on CUDA; a[i] must be aligned to the vector's size. (bev_pool_forward's store path with four 4-byte stores took
-    # 23 us more than with one 16-byte store on the H100: RESULTS.md, 2026-12-14.)
+    # store_four: the 4 consecutive items from a[i] on, from a 4-vector, with one 8- or 16-byte store on CUDA; a[i]
+    # must be aligned to the vector's size. (bev_pool_forward's store path with four 4-byte stores took 23 us more
+    # than with one 16-byte store on the H100: RESULTS.md, 2026-12-14.)
 
     @wp.func_native(_store_snippet("i", _FOUR_ITEMS))
     def store_four(a: wp.array[_t], i: int, v: _v): ...
-
-    @wp.func_native(_store_snippet("i, j", _FOUR_ITEMS))
-    def store_four(a: wp.array2d[_t], i: int, j: int, v: _v): ...  # noqa: F811
 
 
 for _t in (wp.int32, wp.int64, wp.float16, wp.bfloat16, wp.float32, wp.float64):

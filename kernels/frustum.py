@@ -316,21 +316,17 @@ def store_row_part(v: Any, row: int, c: int, channels: int, a: wp.array[Any]):
 
 
 @wp.func
-def store_chunk(acc: Any, dest: int, c: int, channels: int, inner: int, out: wp.array[Any], partial: wp.array2d[Any]):
+def store_chunk(acc: Any, dest: int, c: int, channels: int, inner: int, out: wp.array[Any], partial: wp.array[Any]):
     """Channels c..c+3 (those < channels) of a chunk's sum go to its run's item (dest >= 0, in out's dtype) or,
-    for a run of several chunks, to its slot -1 - dest (the accumulator dtype)."""
-    n = wp.min(channels - c, 4)
+    for a run of several chunks, to row -1 - dest of the partial sums ([slots, channels], the accumulator dtype)."""
     if dest >= 0 and inner == 1:  # cell-major: the item's channels are one row (no layout division)
         store_row_part(wp.vector(acc, dtype=out.dtype), dest, c, channels, out)
     elif dest >= 0:
         o = split_offset(dest, inner, channels) + c * inner
-        for i in range(n):
+        for i in range(wp.min(channels - c, 4)):
             out[o + i * inner] = out.dtype(acc[i])
-    elif channels % 4 == 0:  # rows of whole 4-vectors: aligned
-        store_four(partial, -1 - dest, c, acc)
     else:
-        for i in range(n):
-            partial[-1 - dest, c + i] = acc[i]
+        store_row_part(acc, -1 - dest, c, channels, partial)
 
 
 @wp.func
@@ -352,7 +348,7 @@ def bev_pool_forward(
     out_inner: int,
     # outputs
     out: wp.array[Any],
-    partial: wp.array2d[Any],
+    partial: wp.array[Any],
 ):
     """Sum of depth * feats[pixel, c..c+3] over one chunk of a cell's points, one thread per (chunk, 4 channels).
 
@@ -388,7 +384,7 @@ def bev_pool_forward(
 
 @wp.kernel
 def sum_chunk_partials(
-    partial: wp.array2d[Any],
+    partial: wp.array[Any],
     run_slot: wp.array[wp.int32],
     run_slots: wp.array[wp.int32],
     run_dest: wp.array[wp.int32],
@@ -402,7 +398,7 @@ def sum_chunk_partials(
     first = run_slot[r]
     acc = partial.dtype(0.0)
     for s in range(first, first + run_slots[r]):
-        acc += partial[s, c]
+        acc += load_item(partial, s * channels + c)
     out[split_offset(run_dest[r], inner, channels) + c * inner] = out.dtype(acc)
 
 
@@ -673,11 +669,11 @@ def clear_empty_pixels(
 FLOAT_TYPES = (wp.float32, wp.float64)
 BEV_POOL_FORWARD = {
     t: wp.overload(bev_pool_forward, {"depth": wp.array[t], "feats": wp.array[VEC4_TYPES[t]], "out": wp.array[t],
-                                      "partial": wp.array2d[a]})
+                                      "partial": wp.array[a]})
     for t, a in DATA_ACCUMULATOR_TYPES
 }
 SUM_CHUNK_PARTIALS = {
-    t: wp.overload(sum_chunk_partials, {"partial": wp.array2d[a], "out": wp.array[t]})
+    t: wp.overload(sum_chunk_partials, {"partial": wp.array[a], "out": wp.array[t]})
     for t, a in DATA_ACCUMULATOR_TYPES
 }
 BEV_POOL_BACKWARD_DEPTH = {

@@ -524,10 +524,10 @@ def _bev_pool_op(
     _warp.launch(
         K.BEV_POOL_FORWARD[wt], (chunk_start.shape[0], -(-c // 4)),
         [_flat(depth), _warp.arg(rows, 1), ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest, c, out_inner],
-        [out.view(-1), partial], depth,
+        [out.view(-1), partial.view(-1)], depth,
     )
     _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
-                 [partial, run_slot, run_slots, run_dest, c, out_inner], [out.view(-1)], depth)
+                 [partial.view(-1), run_slot, run_slots, run_dest, c, out_inner], [out.view(-1)], depth)
     return out
 
 

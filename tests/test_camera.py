@@ -221,9 +221,9 @@ def test_bev_pool_backward_matches_reference_and_is_deterministic(device, chunk,
 
 @pytest.mark.parametrize("feature_size", [(8, 22), (40, 6)])
 def test_bev_pool_any_geometry(device, feature_size):
-    """Frustum points at random spots of a coarse grid (a third out of range), not on rays: every cell holds points
-    of many pixels and depth bins, in several chunks, and a pixel's points scatter over the cells. Forward and
-    backward against the reference."""
+    """Frustum points at random spots around a coarse grid (over half out of range), not on rays: every cell holds
+    points of many pixels and depth bins, in several chunks, and a pixel's points scatter over the cells. Forward
+    and backward against the reference."""
     gen = torch.Generator().manual_seed(7)
     fh, fw = feature_size
     geometry = (torch.rand((2, 2, 5, fh, fw, 3), generator=gen, dtype=torch.float64) * 36 - 18) * torch.tensor([1, 1, 0.5])

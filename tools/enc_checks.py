@@ -21,11 +21,11 @@ fp32 = cases["BEVFusionSparseEncoder fwd"].ours
 fp16 = cases["BEVFusionSparseEncoder fwd fp16 autocast (vs fp32)"].ours
 shipped = so.check_sites
 rows = {}
-for _ in range(3):
+for _rep in range(3):
     for mode in ("shipped", "no checks"):
         so.check_sites = shipped if mode == "shipped" else (lambda *a, **k: None)
         for name, fn in (("fp32", fp32), ("fp16", fp16)):
-            for _ in range(3):
+            for _warmup in range(3):
                 fn()
             rows.setdefault((mode, name), []).append(time_wall(fn, dev, 20))
 so.check_sites = shipped

@@ -4,7 +4,8 @@
 # first parts copied to /tmp/wparts by the earlier runs, and this project's wheel from .whl/ (pip wheel --no-deps
 # --no-build-isolation . -w .whl), then run the CUDA tests and the GPU benchmarks, writing logs and JSON under $OUT.
 #   usage: bash tools/gpu_check.sh [bench families...]      (default: all families; "none": no bench)
-#   env: TESTS=0 skips the tests, TEST_K="expr" picks them; PROFILE="family:regex ..." adds torch.profiler tables.
+#   env: TESTS=0 skips the tests, TEST_K="expr" picks them; PROFILE="family:regex ..." adds torch.profiler tables;
+#        WHEELS=dir installs this project's wheel from dir instead of .whl.
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 repo=$(pwd)
@@ -20,7 +21,7 @@ if [ ! -d /tmp/site/warp ]; then
   (cd /tmp/wparts && cat part00 part01 part02 part03 > "$name" && echo "$(cat "$repo/.devwheels/sha256")  $name" | sha256sum -c -) || exit 1
   pip install -q --no-index --no-deps --target /tmp/site "/tmp/wparts/$name" || exit 1
 fi
-pip install -q --no-index --no-deps --upgrade --target /tmp/site .whl/*.whl || exit 1
+pip install -q --no-index --no-deps --upgrade --target /tmp/site "${WHEELS:-.whl}"/*.whl || exit 1
 export PYTHONPATH=/tmp/site
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$out/gpu.txt"
 rm -rf /tmp/t && cp -r tests /tmp/t

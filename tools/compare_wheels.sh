@@ -10,7 +10,7 @@ set -uo pipefail
 export PYTHONUNBUFFERED=1
 out=${OUT:-/tmp/out}
 repo=$(pwd)
-[ $# -ge 2 ] || { echo "usage: $0 DIR_A DIR_B [DIR_C ...]" >&2; exit 2; }
+[ $# -ge 2 ] && [ $# -le 6 ] || { echo "usage: $0 DIR_A DIR_B [DIR_C ...] (2 to 6 builds)" >&2; exit 2; }
 dirs=("$@")
 tags=(A B C D E F)
 WHEELS=${dirs[0]} TESTS=0 bash tools/gpu_check.sh none > /dev/null || exit 1  # warp and A into /tmp/site

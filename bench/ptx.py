@@ -2,8 +2,9 @@
 
 Warp compiles a module ahead of time with NVRTC (``wp.compile_aot_module``; no CUDA driver needed), so the
 instruction mix of a kernel can be read on a CPU machine: how many instructions each basic block has and which
-of them load or store global memory. Static counts only (not timings): they show what a change does to a loop
-or a store path before a GPU is there to time it.
+of them load or store global memory, and (from the compiled cubin) how many registers a thread of each overload
+takes, which bounds how many threads an SM holds. Static counts only (not timings): they show what a change does
+to a loop, a store path or the occupancy before a GPU is there to time it.
 
     python -m attbev_warp.bench.ptx attbev_warp.kernels.frustum bev_pool_forward [--arch 90] [--min 20]
 
@@ -17,6 +18,7 @@ import argparse
 import collections
 import importlib
 import re
+import struct
 import tempfile
 from pathlib import Path
 from typing import NamedTuple
@@ -58,6 +60,52 @@ def kernel_ptx(module: str, kernel: str, arch: int = 90) -> list[Overload]:
     return out
 
 
+EIATTR_REGCOUNT = 0x2F  # a .nv.info attribute of the cubin: (kernel's symbol index, registers per thread)
+
+
+def _cubin_registers(data: bytes) -> dict[str, int]:
+    """Registers per thread of each kernel in a cubin (an ELF64 file), from its .nv.info section's REGCOUNT entries.
+    An entry is (format u8, attribute u8, size u16) + payload; format 4 carries a size-byte payload, 1 none, the
+    others 2 bytes."""
+    shoff, = struct.unpack_from("<Q", data, 0x28)
+    shentsize, shnum, shstrndx = struct.unpack_from("<HHH", data, 0x3A)
+    # Elf64_Shdr: name, type, flags, addr, offset, size, link, info, addralign, entsize
+    sections = [struct.unpack_from("<IIQQQQIIQQ", data, shoff + i * shentsize) for i in range(shnum)]
+
+    def string(table: int, offset: int) -> str:
+        start = sections[table][4] + offset
+        return data[start:data.index(b"\0", start)].decode()
+
+    symtab = next(i for i, s in enumerate(sections) if s[1] == 2)  # SHT_SYMTAB; its link is its string table
+
+    def symbol(index: int) -> str:  # Elf64_Sym entries are 24 bytes, their name offset first
+        return string(sections[symtab][6], struct.unpack_from("<I", data, sections[symtab][4] + 24 * index)[0])
+
+    out = {}
+    for sec in sections:
+        if string(shstrndx, sec[0]) != ".nv.info":
+            continue
+        o, end = sec[4], sec[4] + sec[5]
+        while o < end:
+            fmt, attr, size = struct.unpack_from("<BBH", data, o)
+            if fmt == 4 and attr == EIATTR_REGCOUNT:
+                index, registers = struct.unpack_from("<II", data, o + 4)
+                out[symbol(index)] = registers
+            o += 4 + size if fmt == 4 else 2 if fmt == 1 else 4
+    return out
+
+
+def kernel_registers(module: str, kernel: str, arch: int = 90) -> dict[str, int]:
+    """Registers per thread of every overload of ``kernel`` compiled for ``arch`` (NVRTC's cubin; the GPU's own
+    driver may compile the PTX differently), by the overload's entry name as in :func:`kernel_ptx`."""
+    wp.init()
+    k = getattr(importlib.import_module(module), kernel)
+    with tempfile.TemporaryDirectory() as tmp:
+        (cubin_path,) = wp.compile_aot_module(k.module, arch=arch, module_dir=tmp, use_ptx=False)
+        registers = _cubin_registers(Path(cubin_path).read_bytes())
+    return {name: n for name, n in registers.items() if re.fullmatch(re.escape(kernel) + r"_\w+_cuda_kernel_forward", name)}
+
+
 def global_ops(instructions: list[str], prefix: str) -> collections.Counter:
     """Counts of the instructions starting with ``prefix`` ("ld.global", "st.global")."""
     return collections.Counter(i.split()[0] for i in instructions if i.split()[0].startswith(prefix))
@@ -71,8 +119,10 @@ def main(argv=None) -> None:
     parser.add_argument("--min", type=int, default=20, help="list blocks of at least this many instructions, or "
                                                              "with a global store")
     args = parser.parse_args(argv)
+    registers = kernel_registers(args.module, args.kernel, args.arch)
     for o in kernel_ptx(args.module, args.kernel, args.arch):
-        print(f"{o.name}  ({sum(len(v) for v in o.blocks.values())} instructions; arrays of {', '.join(o.array_types)})")
+        print(f"{o.name}  ({sum(len(v) for v in o.blocks.values())} instructions, {registers.get(o.name, '?')} "
+              f"registers; arrays of {', '.join(o.array_types)})")
         for label, ins in o.blocks.items():
             stores = global_ops(ins, "st.global")
             if len(ins) >= args.min or stores:

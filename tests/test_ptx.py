@@ -7,7 +7,7 @@ from collections import Counter
 import pytest
 import warp as wp
 
-from attbev_warp.bench.ptx import global_ops, kernel_ptx
+from attbev_warp.bench.ptx import global_ops, kernel_ptx, kernel_registers
 
 
 def _nvrtc_sm90() -> bool:
@@ -46,3 +46,14 @@ def test_bev_pool_forward_stores_cell_major_rows_as_vectors(forward_overloads):
         stores = sum((global_ops(ins, "st.global") for ins in forward_overloads[vec].blocks.values()), start=Counter())
         want = 2 if vec.endswith("float32>") else 1
         assert stores[store] == want and stores["st.global.v4.f32"] >= 1, (vec, stores)
+
+
+def test_bev_pool_forward_registers_allow_six_blocks(forward_overloads):
+    """Every overload's register count is read from the cubin, and the float32 and float16 forwards take at most
+    40 registers a thread, so an SM holds 6 blocks of 256 threads (75% occupancy; ncu read 40 on the H100, and
+    the loop waits on loads, so fewer threads in flight cost time); 41-48 registers would leave 5 blocks."""
+    registers = kernel_registers("attbev_warp.kernels.frustum", "bev_pool_forward")
+    assert set(registers) == {o.name for o in forward_overloads.values()}, sorted(registers)
+    assert all(0 < n <= 255 for n in registers.values()), registers
+    for vec in ("wp::vec_t<4, wp::float32>", "wp::vec_t<4, wp::float16>"):
+        assert registers[forward_overloads[vec].name] <= 40, (vec, registers)

@@ -65,8 +65,8 @@ EIATTR_REGCOUNT = 0x2F  # a .nv.info attribute of the cubin: (kernel's symbol in
 
 def _cubin_registers(data: bytes) -> dict[str, int]:
     """Registers per thread of each kernel in a cubin (an ELF64 file), from its .nv.info section's REGCOUNT entries.
-    An entry is (format u8, attribute u8, size u16) + payload; format 4 carries a size-byte payload, 1 none, the
-    others 2 bytes."""
+    An entry starts (format u8, attribute u8): format 4 (sized) follows with a u16 size and that many bytes,
+    format 1 (no value) is those 2 bytes alone, the others 4 bytes in all."""
     shoff, = struct.unpack_from("<Q", data, 0x28)
     shentsize, shnum, shstrndx = struct.unpack_from("<HHH", data, 0x3A)
     # Elf64_Shdr: name, type, flags, addr, offset, size, link, info, addralign, entsize
@@ -103,7 +103,8 @@ def kernel_registers(module: str, kernel: str, arch: int = 90) -> dict[str, int]
     with tempfile.TemporaryDirectory() as tmp:
         (cubin_path,) = wp.compile_aot_module(k.module, arch=arch, module_dir=tmp, use_ptx=False)
         registers = _cubin_registers(Path(cubin_path).read_bytes())
-    return {name: n for name, n in registers.items() if re.fullmatch(re.escape(kernel) + r"_\w+_cuda_kernel_forward", name)}
+    entry = re.compile(re.escape(kernel) + r"_\w+_cuda_kernel_forward")
+    return {name: n for name, n in registers.items() if entry.fullmatch(name)}
 
 
 def global_ops(instructions: list[str], prefix: str) -> collections.Counter:

@@ -44,16 +44,27 @@ class Overload(NamedTuple):
     blocks: "collections.OrderedDict[str, list[str]]"
 
 
-def kernel_ptx(module: str, kernel: str, arch: int = 90) -> list[Overload]:
-    """Every overload of ``kernel`` (defined in Python module ``module``) compiled to PTX for ``arch``."""
+def _compile(module: str, kernel: str, arch: int, tmp: str, use_ptx: bool) -> Path:
+    """The Warp module holding ``kernel`` (defined in Python module ``module``) compiled by NVRTC for ``arch`` into
+    directory ``tmp``: its PTX or its cubin."""
     wp.init()
     k = getattr(importlib.import_module(module), kernel)
+    (path,) = wp.compile_aot_module(k.module, arch=arch, module_dir=tmp, use_ptx=use_ptx)
+    return Path(path)
+
+
+def _entry(kernel: str) -> str:
+    """The pattern of the CUDA entry names of ``kernel``'s overloads (Warp appends a hash per overload)."""
+    return re.escape(kernel) + r"_\w+_cuda_kernel_forward"
+
+
+def kernel_ptx(module: str, kernel: str, arch: int = 90) -> list[Overload]:
+    """Every overload of ``kernel`` (defined in Python module ``module``) compiled to PTX for ``arch``."""
     with tempfile.TemporaryDirectory() as tmp:
-        (ptx_path,) = wp.compile_aot_module(k.module, arch=arch, module_dir=tmp, use_ptx=True)
-        ptx = Path(ptx_path).read_text()
+        ptx = _compile(module, kernel, arch, tmp, use_ptx=True).read_text()
         cuda = next(Path(tmp).glob("*.cu")).read_text()
     out = []
-    for m in re.finditer(r"\.entry (" + re.escape(kernel) + r"_\w+_cuda_kernel_forward)\(", ptx):
+    for m in re.finditer(r"\.entry (" + _entry(kernel) + r")\(", ptx):
         signature = re.search(re.escape(m.group(1)) + r"\((.*?)\)\n", cuda, re.S)
         types = sorted(set(re.findall(r"wp::array_t<(.+?)> var_", signature.group(1)))) if signature else []
         out.append(Overload(m.group(1), types, blocks(ptx[m.end(): ptx.find("\n}", m.end())])))
@@ -98,13 +109,9 @@ def _cubin_registers(data: bytes) -> dict[str, int]:
 def kernel_registers(module: str, kernel: str, arch: int = 90) -> dict[str, int]:
     """Registers per thread of every overload of ``kernel`` compiled for ``arch`` (NVRTC's cubin; the GPU's own
     driver may compile the PTX differently), by the overload's entry name as in :func:`kernel_ptx`."""
-    wp.init()
-    k = getattr(importlib.import_module(module), kernel)
     with tempfile.TemporaryDirectory() as tmp:
-        (cubin_path,) = wp.compile_aot_module(k.module, arch=arch, module_dir=tmp, use_ptx=False)
-        registers = _cubin_registers(Path(cubin_path).read_bytes())
-    entry = re.compile(re.escape(kernel) + r"_\w+_cuda_kernel_forward")
-    return {name: n for name, n in registers.items() if entry.fullmatch(name)}
+        registers = _cubin_registers(_compile(module, kernel, arch, tmp, use_ptx=False).read_bytes())
+    return {name: n for name, n in registers.items() if re.fullmatch(_entry(kernel), name)}
 
 
 def global_ops(instructions: list[str], prefix: str) -> collections.Counter:

@@ -106,6 +106,26 @@ def test_output_sites_check_their_coords(device, batch_size):
             sparse_ops.output_sites(coords, (4, 4, 4), 3, 2, 1, batch_size)
 
 
+def test_sites_are_checked_once_per_forward(device, monkeypatch):
+    """The encoder checks its input sites when it wraps them (one host sync), not again at each of its 4 strided
+    layers' output_sites: check=False gives the same sites, and the layers pass it for a SparseTensor's sites."""
+    x = random_sparse(device)
+    kwargs = dict(kernel_size=3, stride=2, padding=1, batch_size=2)
+    torch.testing.assert_close(sparse_ops.output_sites(x.indices, x.spatial_shape, check=False, **kwargs),
+                               sparse_ops.output_sites(x.indices, x.spatial_shape, **kwargs))
+    enc = BEVFusionSparseEncoder(in_channels=4, sparse_shape=(16, 16, 41), base_channels=4, output_channels=6,
+                                 encoder_channels=((4, 4, 8), (8, 8, 8), (8, 8, 8), (8, 8))).to(device).eval()
+    checked = []
+    shipped = sparse_ops.check_sites
+    monkeypatch.setattr(sparse_ops, "check_sites", lambda name, *a, **k: checked.append(name) or shipped(name, *a, **k))
+    gen = torch.Generator().manual_seed(0)
+    xyz = torch.stack([torch.randint(0, n, (300,), generator=gen) for n in (16, 16, 41)], 1)
+    sites = torch.unique(torch.cat([torch.randint(0, 2, (300, 1), generator=gen), xyz], 1), dim=0).int().to(device)
+    with torch.no_grad():
+        enc(torch.randn(sites.shape[0], 4, device=device), sites, 2)
+    assert checked.count("indices") == 1 and "coords" not in checked  # (CPU kernel maps check "in_coords": no sync)
+
+
 def test_kernel_map_checks_its_inputs_on_cpu():
     """A site outside the grid would alias another site's key, a repeated one two rows: ValueError on CPU."""
     coords = torch.tensor([[0, 1, 2, 3], [0, 0, 4, 0]], dtype=torch.int32)

@@ -128,8 +128,9 @@ class _SparseConv(nn.Module):
             if self.subm:
                 out_coords, out_shape = x.indices, x.spatial_shape
             else:
+                # x's sites were checked when x was built (or made by a layer): no second check, no host sync
                 out_coords, out_shape = sparse_ops.output_sites(x.indices, x.spatial_shape, self.kernel_size, self.stride,
-                                                                self.padding, x.batch_size)
+                                                                self.padding, x.batch_size, check=False)
             kmap = sparse_ops.kernel_map(x.indices, x.spatial_shape, out_coords, self.kernel_size, self.stride, self.padding)
             entry = [out_coords, out_shape, kmap, None]
             if key is not None:

@@ -66,12 +66,14 @@ def check_sites(name: str, coords: Tensor, spatial_shape: Sequence[int], batch_s
 
 
 def output_sites(coords: Tensor, spatial_shape: Sequence[int], kernel_size, stride, padding,
-                 batch_size: int | None = None) -> tuple[Tensor, List[int]]:
+                 batch_size: int | None = None, check: bool = True) -> tuple[Tensor, List[int]]:
     """Output sites of a (non-submanifold) sparse convolution: every in-grid site some active input reaches.
 
     ``coords``: int32 [M, 4] (b, x, y, z), batch ids in [0, batch_size) (>= 0 without ``batch_size``), x, y, z
-    inside ``spatial_shape``; a repeated row counts once. Checked (ValueError; the op syncs with the host for
-    its output size anyway). With ``batch_size`` and an output grid of at most DENSE_SITES_MAX_CELLS
+    inside ``spatial_shape``; a repeated row counts once. ``check`` validates them (ValueError; one aminmax and a
+    host sync more); the sparse layers pass False for the sites of a ``SparseTensor``, checked when it was built
+    (unchecked, a site outside the grid writes outside the dense grid's flags). With ``batch_size`` and an
+    output grid of at most DENSE_SITES_MAX_CELLS
     cells over the batch and DENSE_SITES_PER_CANDIDATE per candidate (input x offset), the sites are flagged on
     that dense grid and compacted in order (a scan: no hash, no sort); otherwise the candidates are deduplicated
     by the Warp hash and sorted.
@@ -86,7 +88,8 @@ def output_sites(coords: Tensor, spatial_shape: Sequence[int], kernel_size, stri
     cells = (batch_size or 0) * math.prod(out_shape)
     if batch_size is not None and batch_size < 1:
         raise ValueError(f"batch_size must be >= 1 or None, got {batch_size}")
-    check_sites("coords", coords, spatial_shape, batch_size, distinct=False)
+    if check:
+        check_sites("coords", coords, spatial_shape, batch_size, distinct=False)
     # the grid's fill, scan and compaction cost ~ its cells; the hash's ~ the candidates (inputs x taps)
     dense = 0 < cells <= min(DENSE_SITES_MAX_CELLS, DENSE_SITES_PER_CANDIDATE * coords.shape[0] * math.prod(k))
     sites = _mode.call(_output_sites_op, coords.contiguous(), out_shape, k, s, p, batch_size if dense else 0)

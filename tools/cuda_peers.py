@@ -6,14 +6,16 @@ with nvcc (so not shipped, not a dependency) and launched through ctypes on torc
   zero-filled cell-major buffer [B, Z, X, Y, C] (the fill is timed with it, as the op allocates it).
 * ``chunk_pool<P, G>``: the Warp ``bev_pool_forward``'s own algorithm in CUDA C (the same schedule, 16-byte feature
   loads), with ``__ldg`` and 32-bit indexing, P points loaded before they are used and G 4-channel groups a thread;
-  <4, 1> is the Warp kernel's loop: what it costs without Warp's code generation. Timed alone against the Warp
-  forward kernel alone.
+  <4, 1> is the Warp kernel's loop: what it costs without Warp's code generation. ``staged`` variants first load
+  each chunk's point indices and depth values together into shared memory (a chunk's threads share the loads),
+  then sum reading them there. Timed alone against the Warp forward kernel alone.
 
 Each is checked against ``camera.bev_pool`` (float32, channels-last feats, the real rig) before it is timed; times are
 torch.profiler CUDA kernel sums per call (mean of 30 calls after 3), as tools/camera_kernels.py. ptxas' register
 report is printed.
 
-    PYTHONPATH=/tmp/site python tools/cuda_peers.py          (needs nvcc: /usr/local/cuda/bin)
+    PYTHONPATH=/tmp/site python tools/cuda_peers.py [chunk]      (the plan's chunk, default 64; needs nvcc:
+                                                                 /usr/local/cuda/bin)
 """
 import ctypes
 import os
@@ -96,13 +98,59 @@ extern "C" void launch_v2_peer(const float* depth, const float* feat, const int*
                                                           lengths, intervals, c, out);
 }
 
+// Each chunk's point indices staged first: its c4 threads load its points' (pixel row offset, depth value) pairs
+// together (coalesced index loads, all gathers of the chunk in flight at once) into shared memory, then each sums
+// its 4 channels reading them there (a broadcast) and loading only the feature vectors from global memory.
+// CPB chunks a block (CPB * c4 threads), at most `chunk` points a chunk.
+template <int CPB, int P>
+__global__ void chunk_pool_staged(const float* __restrict__ depth, const float4* __restrict__ feats,
+                                  const int* __restrict__ rd, const int* __restrict__ rf,
+                                  const int* __restrict__ chunk_start, const int* __restrict__ chunk_length,
+                                  const int* __restrict__ chunk_dest, int chunks, int c4, int chunk,
+                                  float4* __restrict__ out, float4* __restrict__ partial) {
+  extern __shared__ int2 staged[];  // [CPB][chunk]: (pixel * c4, depth bits)
+  int lc = threadIdx.x / c4, g = threadIdx.x - lc * c4;
+  int j = blockIdx.x * CPB + lc;
+  int2* mine = staged + lc * chunk;
+  int k = 0, n = 0;
+  if (j < chunks) {
+    k = __ldg(chunk_start + j);
+    n = __ldg(chunk_length + j);
+    for (int i = g; i < n; i += c4)
+      mine[i] = make_int2(__ldg(rf + k + i) * c4, __float_as_int(__ldg(depth + __ldg(rd + k + i))));
+  }
+  __syncthreads();
+  if (j >= chunks) return;
+  float4 acc = make_float4(0.f, 0.f, 0.f, 0.f);
+  int i = 0;
+  for (; i + P - 1 < n; i += P) {
+    int2 e[P];
+    float4 v[P];
+#pragma unroll
+    for (int p = 0; p < P; ++p) e[p] = mine[i + p];
+#pragma unroll
+    for (int p = 0; p < P; ++p) v[p] = __ldg(feats + e[p].x + g);
+#pragma unroll
+    for (int p = 0; p < P; ++p) add_point(acc, __int_as_float(e[p].y), v[p]);
+  }
+  for (; i < n; ++i) add_point(acc, __int_as_float(mine[i].y), __ldg(feats + mine[i].x + g));
+  int dest = __ldg(chunk_dest + j);
+  if (dest >= 0) out[dest * c4 + g] = acc; else partial[(-1 - dest) * c4 + g] = acc;
+}
+
+#define STAGED(CPB, P) chunk_pool_staged<CPB, P><<<(unsigned)((chunks + CPB - 1) / CPB), CPB * c4, \
+    CPB * chunk * sizeof(int2), stream>>>(depth, feats, rd, rf, chunk_start, chunk_length, chunk_dest, chunks, c4, \
+    chunk, out, partial)
+
 #define CHUNK_POOL(P, G) chunk_pool<P, G><<<(unsigned)(((long)chunks * (c4 / G) + 255) / 256), 256, 0, stream>>>( \
     depth, feats, rd, rf, chunk_start, chunk_length, chunk_dest, chunks, c4, out, partial)
 
-// variant: 0 = <4, 1>, 1 = <8, 1>, 2 = <2, 1>, 3 = <4, 2>, 4 = <2, 2>, 5 = <1, 4>
+// variant: 0 = <4, 1>, 1 = <8, 1>, 2 = <2, 1>, 3 = <4, 2>, 4 = <2, 2>, 5 = <1, 4>; staged <chunks a block, P>:
+// 6 = <8, 4>, 7 = <8, 8>, 8 = <12, 4>, 9 = <16, 4>, 10 = <4, 4>, 11 = <16, 8>, 12 = <6, 8>, 13 = <10, 8>,
+// 14 = <8, 16>, 15 = <4, 8>
 extern "C" void launch_chunk_pool(int variant, const float* depth, const float4* feats, const int* rd, const int* rf,
                                   const int* chunk_start, const int* chunk_length, const int* chunk_dest, int chunks,
-                                  int c4, float4* out, float4* partial, cudaStream_t stream) {
+                                  int c4, int chunk, float4* out, float4* partial, cudaStream_t stream) {
   switch (variant) {
     case 0: CHUNK_POOL(4, 1); break;
     case 1: CHUNK_POOL(8, 1); break;
@@ -110,12 +158,24 @@ extern "C" void launch_chunk_pool(int variant, const float* depth, const float4*
     case 3: CHUNK_POOL(4, 2); break;
     case 4: CHUNK_POOL(2, 2); break;
     case 5: CHUNK_POOL(1, 4); break;
+    case 6: STAGED(8, 4); break;
+    case 7: STAGED(8, 8); break;
+    case 8: STAGED(12, 4); break;
+    case 9: STAGED(16, 4); break;
+    case 10: STAGED(4, 4); break;
+    case 11: STAGED(16, 8); break;
+    case 12: STAGED(6, 8); break;
+    case 13: STAGED(10, 8); break;
+    case 14: STAGED(8, 16); break;
+    case 15: STAGED(4, 8); break;
   }
 }
 """
 
 
-VARIANTS = ["<4 points, 1 group>", "<8, 1>", "<2, 1>", "<4, 2>", "<2, 2>", "<1, 4>"]  # launch_chunk_pool's
+VARIANTS = ["<4 points, 1 group>", "<8, 1>", "<2, 1>", "<4, 2>", "<2, 2>", "<1, 4>",  # launch_chunk_pool's
+            "staged <8 chunks a block, 4 points>", "staged <8, 8>", "staged <12, 4>", "staged <16, 4>",
+            "staged <4, 4>", "staged <16, 8>", "staged <6, 8>", "staged <10, 8>", "staged <8, 16>", "staged <4, 8>"]
 
 
 def build() -> ctypes.CDLL:
@@ -126,7 +186,8 @@ def build() -> ctypes.CDLL:
     nvcc = os.path.join(os.environ.get("CUDA_HOME", "/usr/local/cuda"), "bin", "nvcc")
     done = subprocess.run([nvcc, "-O3", "-arch=sm_90", "-shared", "-Xcompiler", "-fPIC", "-Xptxas", "-v", "-o", lib,
                            src], capture_output=True, text=True)
-    print("\n".join(line for line in done.stderr.splitlines() if "entry function" in line or "registers" in line or "error" in line))
+    report = ("entry function", "registers", "error")
+    print("\n".join(line for line in done.stderr.splitlines() if any(word in line for word in report)))
     if done.returncode:
         sys.exit(f"nvcc failed ({done.returncode})")
     return ctypes.CDLL(lib)
@@ -149,7 +210,8 @@ def main() -> None:
     dev = torch.device("cuda")
     rig = real_rig(dev)
     geometry = camera.frustum_geometry(rig["cam2lidar"], rig["camera_intrinsics"], rig["img_aug"], rig["lidar_aug"])
-    plan = camera.bev_pool_plan(geometry)
+    plan = camera.bev_pool_plan(geometry, chunk=int(sys.argv[1]) if len(sys.argv) > 1 else camera.DEFAULT_CHUNK)
+    chunk = int(plan.pool.chunk_length.max())  # the staged kernels' shared memory: this many points a chunk
     gen = torch.Generator(device=dev).manual_seed(0)
     c = bc.C
     depth = torch.rand((1, 6, 118, 32, 88), generator=gen, device=dev).softmax(2)
@@ -182,7 +244,8 @@ def main() -> None:
         lib.launch_chunk_pool(ctypes.c_int(variant), ptr(depth), ptr(feats), ptr(plan.ranks_depth),
                               ptr(plan.ranks_feat), ptr(pool.chunk_start),
                               ptr(pool.chunk_length), ptr(pool.chunk_dest),
-                              ctypes.c_int(pool.chunk_start.shape[0]), ctypes.c_int(c4), ptr(out_cm),
+                              ctypes.c_int(pool.chunk_start.shape[0]), ctypes.c_int(c4), ctypes.c_int(chunk),
+                              ptr(out_cm),
                               ptr(partial), stream())
 
     def bev(rows):  # cell-major rows [cells, C] -> the op's [B, Z*C, X, Y]

@@ -73,10 +73,9 @@ def output_sites(coords: Tensor, spatial_shape: Sequence[int], kernel_size, stri
     inside ``spatial_shape``; a repeated row counts once. ``check`` validates them (ValueError; one aminmax and a
     host sync more); the sparse layers pass False for the sites of a ``SparseTensor``, checked when it was built
     (unchecked, a site outside the grid writes outside the dense grid's flags). With ``batch_size`` and an
-    output grid of at most DENSE_SITES_MAX_CELLS
-    cells over the batch and DENSE_SITES_PER_CANDIDATE per candidate (input x offset), the sites are flagged on
-    that dense grid and compacted in order (a scan: no hash, no sort); otherwise the candidates are deduplicated
-    by the Warp hash and sorted.
+    output grid of at most DENSE_SITES_MAX_CELLS cells over the batch and DENSE_SITES_PER_CANDIDATE per candidate
+    (input x offset), the sites are flagged on that dense grid and compacted in order (a scan: no hash, no
+    sort); otherwise the candidates are deduplicated by the Warp hash and sorted.
 
     Returns ``(out_coords int32 [M_out, 4] sorted by (b, x, y, z), out_shape)``.
     """

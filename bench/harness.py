@@ -66,14 +66,17 @@ def time_events(fn: Callable[[], Any], iters: int) -> float:
     return statistics.median(samples)
 
 
-def time_kernels(fn: Callable[[], Any], device: torch.device, iters: int) -> float:
+def time_kernels(fn: Callable[[], Any], device: torch.device, iters: int,
+                 keep: Callable[[str], bool] | None = None) -> float:
+    """µs of CUDA kernels per call (torch.profiler sums); ``keep``: only the kernels whose name it accepts."""
     from torch.profiler import ProfilerActivity, profile
 
     with profile(activities=[ProfilerActivity.CUDA]) as prof:
         for _ in range(iters):
             fn()
         _sync(device)
-    total = sum(e.time_range.elapsed_us() for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA)
+    total = sum(e.time_range.elapsed_us() for e in prof.events()
+                if e.device_type == torch.autograd.DeviceType.CUDA and (keep is None or keep(e.name)))
     return total / iters
 
 

@@ -26,6 +26,7 @@ import tempfile
 import torch
 
 from attbev_warp.bench import camera as bc
+from attbev_warp.bench.harness import time_kernels
 from attbev_warp.ops import camera
 from attbev_warp.testing import real_rig
 
@@ -193,16 +194,12 @@ def build() -> ctypes.CDLL:
     return ctypes.CDLL(lib)
 
 
-def kernel_us(fn, keep=lambda name: True, calls=30) -> float:
-    """Mean CUDA kernel time per call (µs) of the kernels whose name ``keep`` accepts."""
+def kernel_us(fn, keep=None) -> float:
+    """Mean CUDA kernel time per call (µs) over 30 calls after 3, of the kernels whose name ``keep`` accepts."""
     for _ in range(3):
         fn()
     torch.cuda.synchronize()
-    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
-        for _ in range(calls):
-            fn()
-        torch.cuda.synchronize()
-    return sum(e.device_time_total for e in prof.key_averages() if keep(e.key)) / calls
+    return time_kernels(fn, torch.device("cuda"), 30, keep)
 
 
 def main() -> None:
@@ -264,12 +261,10 @@ def main() -> None:
             0, run, partial[slot])
         print(f"chunk_pool {VARIANTS[variant]} max |diff| vs bev_pool:", (bev(out_cm) - ours).abs().max().item())
 
-    def warp_forward(name):
-        return "bev_pool_forward" in name
-
     rows = [
         ("bev_pool (Warp), all kernels", kernel_us(lambda: camera.bev_pool(depth, feats_cl, plan))),
-        ("bev_pool_forward (Warp) alone", kernel_us(lambda: camera.bev_pool(depth, feats_cl, plan), warp_forward)),
+        ("bev_pool_forward (Warp) alone",
+         kernel_us(lambda: camera.bev_pool(depth, feats_cl, plan), lambda name: "bev_pool_forward" in name)),
         *((f"chunk_pool {v} (CUDA C) alone", kernel_us(lambda i=i: chunks(i), lambda name: "chunk_pool" in name))
           for i, v in enumerate(VARIANTS)),
         ("v2_peer (CUDA C) + its zero fill", kernel_us(v2)),

@@ -5,7 +5,8 @@
 # --no-build-isolation . -w DIR` in each tree (`git worktree add ../base REV` for an older one); warp-lang comes as
 # in tools/gpu_check.sh (.dwx/ or .devwheels/).
 #   usage: bash tools/compare_wheels.sh DIR_A DIR_B [DIR_C ...]    env: ROUNDS (default 2); TESTS=0 skips the tests;
-#          TESTS_FROM=dir: the last build's tests when they differ from this checkout's (default tests)
+#          TESTS_FROM=dir: the last build's tests when they differ from this checkout's (default tests); PEERS=1 then
+#          runs tools/cuda_peers.py (CUDA C kernels; needs nvcc) with the last build, for same-machine figures
 set -uo pipefail
 export PYTHONUNBUFFERED=1
 out=${OUT:-/tmp/out}
@@ -26,8 +27,12 @@ for round in $(seq "${ROUNDS:-2}"); do
       | tee "$out/camera_${tags[$i]}_$round.txt")
   done
 done
-[ "${TESTS:-1}" = 0 ] && exit 0
 last=$((${#dirs[@]} - 1))
+if [ "${PEERS:-0}" = 1 ]; then
+  (cd /tmp && PYTHONPATH=$(path_of "$last") timeout 120 python "$repo/tools/cuda_peers.py" > "$out/peers.txt" 2>&1
+   grep " us$" "$out/peers.txt")
+fi
+[ "${TESTS:-1}" = 0 ] && exit 0
 rm -rf /tmp/tests_last && cp -r "${TESTS_FROM:-tests}" /tmp/tests_last
 (cd /tmp/tests_last && PYTHONPATH=$(path_of "$last") timeout 150 python -m pytest -q -p no:cacheprovider test_camera.py \
   test_compat.py -k "cuda or graphs" > "$out/tests_${tags[$last]}.log" 2>&1; tail -3 "$out/tests_${tags[$last]}.log")

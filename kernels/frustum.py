@@ -382,6 +382,181 @@ def bev_pool_forward(
     store_chunk(acc, chunk_dest[j], g * 4, channels, out_inner, out, partial)
 
 
+# bev_pool's CUDA forward for half types and float32 with cell-major rows of whole 4-vectors (BEVFusion's case):
+# the cell-chunk sum with each chunk's (feature row, depth) pairs staged in shared memory first. A chunk's c4
+# threads load its points' two ranks and depth values together (coalesced rank loads, all of the chunk's depth
+# gathers in flight at once), then each sums its 4 channels reading the pairs there (a broadcast), so per point a
+# warp issues one global load (its feature vectors) where bev_pool_forward issues four, two of them behind the
+# others. On an H200 this design in CUDA C ran 63.4 us against the loop's 70.6 (bench/RESULTS.md, 2026-12-20); a
+# first port to Warp tiles ran 14 us slower (its staging loads behind branches and barriers), so it is written here
+# as the CUDA C it was measured as. Shared memory and barriers have no CPU form: the op launches it on CUDA only,
+# STAGED_CHUNKS chunks a block (blocks of STAGED_CHUNKS * c4 threads, the launch a whole number of blocks); a chunk
+# longer than STAGED_POINTS takes several rounds of staging, as many as its block's longest.
+STAGED_CHUNKS = 8
+STAGED_POINTS = 64
+
+_STAGED_FORWARD = """
+#if defined(__CUDA_ARCH__)
+    using T = decltype(wp::add(*depth.data, *depth.data));
+    using V = decltype(wp::add(*feats.data, *feats.data));  // 4 channels of T: 16 or 8 bytes
+    constexpr int CHUNKS = @CHUNKS@, POINTS = @POINTS@;
+    __shared__ int2 staged[CHUNKS * POINTS];  // per chunk of the block: (feature row offset, depth bits)
+    const int lc = threadIdx.x / c4, g = threadIdx.x - lc * c4;
+    const int j = blockIdx.x * (blockDim.x / c4) + lc;
+    int2* mine = staged + lc * POINTS;
+    auto feature = [&](int row) {  // one 16- / 8-byte read-only load of a 4-vector, widened to float
+        V v;
+        if constexpr (sizeof(V) == 16) {
+            const int4 bits = __ldg(reinterpret_cast<const int4*>(feats.data + row));
+            memcpy(&v, &bits, 16);
+        } else {
+            const int2 bits = __ldg(reinterpret_cast<const int2*>(feats.data + row));
+            memcpy(&v, &bits, 8);
+        }
+        return make_float4(static_cast<float>(v.c[0]), static_cast<float>(v.c[1]), static_cast<float>(v.c[2]),
+                           static_cast<float>(v.c[3]));
+    };
+    auto store = [](auto* p, auto v) {  // one 16- / 8-byte store (wp vectors have their scalar's alignment)
+        static_assert(sizeof(v) == 16 || sizeof(v) == 8);
+        if constexpr (sizeof(v) == 16) {
+            int4 bits;
+            memcpy(&bits, &v, 16);
+            *reinterpret_cast<int4*>(p) = bits;
+        } else {
+            int2 bits;
+            memcpy(&bits, &v, 8);
+            *reinterpret_cast<int2*>(p) = bits;
+        }
+    };
+    auto add = [](float4& acc, int2 e, float4 f) {
+        const float d = __int_as_float(e.y);
+        acc.x += d * f.x; acc.y += d * f.y; acc.z += d * f.z; acc.w += d * f.w;
+    };
+    int k = 0, n = 0;
+    if (j < chunks) {
+        k = __ldg(chunk_start.data + j);
+        n = __ldg(chunk_length.data + j);
+    }
+    float4 acc = make_float4(0.f, 0.f, 0.f, 0.f);
+    // every thread of the block takes part in every barrier: rounds while any chunk of the block has points left
+    for (int base = 0; __syncthreads_or(base < n); base += POINTS) {
+        const int m = min(n - base, POINTS);
+#pragma unroll 4
+        for (int i = g; i < m; i += c4) {
+            const int q = k + base + i;
+            mine[i] = make_int2(__ldg(ranks_feat.data + q) * c4,
+                                __float_as_int(static_cast<float>(depth.data[__ldg(ranks_depth.data + q)])));
+        }
+        __syncthreads();
+        int i = 0;
+        for (; i + 8 <= m; i += 8) {  // 8 feature loads in flight
+            int2 e[8];
+            float4 f[8];
+#pragma unroll
+            for (int p = 0; p < 8; ++p) e[p] = mine[i + p];
+#pragma unroll
+            for (int p = 0; p < 8; ++p) f[p] = feature(e[p].x + g);
+#pragma unroll
+            for (int p = 0; p < 8; ++p) add(acc, e[p], f[p]);
+        }
+        for (; i < m; ++i) add(acc, mine[i], feature(mine[i].x + g));
+    }
+    if (j < chunks) {
+        const int dest = __ldg(chunk_dest.data + j);
+        if (dest >= 0) {
+            V r;
+            r.c[0] = T(acc.x); r.c[1] = T(acc.y); r.c[2] = T(acc.z); r.c[3] = T(acc.w);
+            store(out.data + dest * c4 + g, r);
+        } else {
+            store(partial.data + (-1 - dest) * c4 + g, wp::vec4(acc.x, acc.y, acc.z, acc.w));
+        }
+    }
+#endif
+""".replace("@CHUNKS@", str(STAGED_CHUNKS)).replace("@POINTS@", str(STAGED_POINTS))
+
+for _t in (wp.float16, wp.bfloat16, wp.float32):
+
+    @wp.func_native(_STAGED_FORWARD)
+    def staged_chunk_sums(
+        depth: wp.array[_t],
+        feats: wp.array[VEC4_TYPES[_t]],
+        ranks_depth: wp.array[wp.int32],
+        ranks_feat: wp.array[wp.int32],
+        chunk_start: wp.array[wp.int32],
+        chunk_length: wp.array[wp.int32],
+        chunk_dest: wp.array[wp.int32],
+        chunks: int,
+        c4: int,
+        out: wp.array[VEC4_TYPES[_t]],
+        partial: wp.array[wp.vec4f],
+    ): ...
+
+
+@wp.kernel
+def bev_pool_forward_staged(
+    depth: wp.array[Any],
+    feats: wp.array[Any],
+    ranks_depth: wp.array[wp.int32],
+    ranks_feat: wp.array[wp.int32],
+    chunk_start: wp.array[wp.int32],
+    chunk_length: wp.array[wp.int32],
+    chunk_dest: wp.array[wp.int32],
+    chunks: int,
+    c4: int,
+    # outputs
+    out: wp.array[Any],
+    partial: wp.array[wp.vec4f],
+):
+    """bev_pool_forward's sums (sequential order within a chunk) for cell-major rows of c4 4-vectors of dtype T
+    (out [cells * c4], partial [slots * c4] float32); feats [pixels * c4] 4-vectors of T. CUDA only: blocks of
+    STAGED_CHUNKS * c4 threads, thread (chunk j, group g) as above, the launch a whole number of blocks."""
+    staged_chunk_sums(depth, feats, ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest, chunks, c4, out,
+                      partial)
+
+
+# feats [planes, C, P] (channels-first) copied to [planes, P, C] (channels-last, what the pools read): a block of
+# 32 x 8 threads moves one 32 x 32 tile of a plane through shared memory, so that both the reads (along P) and the
+# writes (along C) coalesce. CUDA only, as the staged forward (a barrier); the op copies with torch elsewhere.
+_TRANSPOSE_PLANES = """
+#if defined(__CUDA_ARCH__)
+    using T = decltype(wp::add(*src.data, *src.data));
+    __shared__ T tile[32][33];  // one column of padding: the transposed reads hit 32 banks
+    const int tx = threadIdx.x & 31, ty = threadIdx.x >> 5;
+    const int ptiles = (pixels + 31) / 32, ctiles = (channels + 31) / 32;
+    const int pt = blockIdx.x % ptiles, ct = (blockIdx.x / ptiles) % ctiles, plane = blockIdx.x / ptiles / ctiles;
+    const long long base = static_cast<long long>(plane) * channels * pixels;
+    for (int r = ty; r < 32; r += 8) {
+        const int c = ct * 32 + r, p = pt * 32 + tx;
+        if (c < channels && p < pixels) tile[r][tx] = src.data[base + static_cast<long long>(c) * pixels + p];
+    }
+    __syncthreads();
+    for (int r = ty; r < 32; r += 8) {
+        const int p = pt * 32 + r, c = ct * 32 + tx;
+        if (c < channels && p < pixels) dst.data[base + static_cast<long long>(p) * channels + c] = tile[tx][r];
+    }
+#endif
+"""
+TRANSPOSE_BLOCK = 256
+
+for _t in (wp.float16, wp.bfloat16, wp.float32, wp.float64):
+
+    @wp.func_native(_TRANSPOSE_PLANES)
+    def transpose_tile(src: wp.array[_t], channels: int, pixels: int, dst: wp.array[_t]): ...
+
+
+@wp.kernel
+def transpose_planes(
+    src: wp.array[Any],
+    channels: int,
+    pixels: int,
+    # outputs
+    dst: wp.array[Any],
+):
+    """dst[plane, p, c] = src[plane, c, p] (flat, contiguous): a block of TRANSPOSE_BLOCK threads per 32 x 32 tile,
+    tiles numbered (plane, channel tile, pixel tile) with the pixel tile fastest."""
+    transpose_tile(src, channels, pixels, dst)
+
+
 @wp.kernel
 def sum_chunk_partials(
     partial: wp.array[Any],
@@ -671,6 +846,15 @@ BEV_POOL_FORWARD = {
     t: wp.overload(bev_pool_forward, {"depth": wp.array[t], "feats": wp.array[VEC4_TYPES[t]], "out": wp.array[t],
                                       "partial": wp.array[a]})
     for t, a in DATA_ACCUMULATOR_TYPES
+}
+BEV_POOL_FORWARD_STAGED = {
+    t: wp.overload(bev_pool_forward_staged, {"depth": wp.array[t], "feats": wp.array[VEC4_TYPES[t]],
+                                             "out": wp.array[VEC4_TYPES[t]]})
+    for t in (wp.float16, wp.bfloat16, wp.float32)
+}
+TRANSPOSE_PLANES = {
+    t: wp.overload(transpose_planes, {"src": wp.array[t], "dst": wp.array[t]})
+    for t in (wp.float16, wp.bfloat16, wp.float32, wp.float64)
 }
 SUM_CHUNK_PARTIALS = {
     t: wp.overload(sum_chunk_partials, {"partial": wp.array[a], "out": wp.array[t]})

@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import requires_cuda
+
 from attbev_warp.data import infos, sample
 from attbev_warp.ops import camera
 from attbev_warp.testing import real_frame_points, real_rig
@@ -144,6 +146,48 @@ def test_bev_pool_z_layout_and_channels_last(device, c):
     torch.testing.assert_close(camera.bev_pool(depth, channels_last, plan), want)
     every_other = [k for z in range(3) for k in range(z * c, z * c + c, 2)]
     torch.testing.assert_close(camera.bev_pool(depth, feats[:, :, ::2], plan), want[:, every_other])
+
+
+@requires_cuda
+@pytest.mark.parametrize("dtype, chunk, c", [
+    (torch.float32, 2, 80), (torch.float32, camera.DEFAULT_CHUNK, 80), (torch.float32, 1000, 80),
+    (torch.float16, 1000, 80), (torch.bfloat16, 2, 80), (torch.float32, 1000, 12), (torch.float32, 1000, 132),
+])
+def test_bev_pool_staged_forward_on_cuda(dtype, chunk, c, monkeypatch):
+    """On CUDA, cell-major rows of whole 4-vectors take the staged forward (kernels/frustum.py): chunks of 2 points
+    (slots), of at most 64 (one staging round) and up to 162 (three rounds, the block's longest chunk setting the
+    count); 3, 20 and 33 4-vectors a row (a chunk's threads within one warp, across two). Against the float64
+    reference, and against bev_pool_forward's sums (another order: close, not equal)."""
+    monkeypatch.setattr(camera, "STAGED_FORWARD", True)
+    dev = torch.device("cuda")
+    geometry = camera.frustum_geometry_reference(*random_rig(2, 3), **SMALL).to(dev)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS, chunk=chunk)
+    assert int(plan.pool.chunk_length.max()) == min(chunk, 162)
+    depth, feats = (t.to(dtype) for t in pool_inputs(geometry, c=c, device=dev))
+    assert camera._staged(depth, c, 1)
+    got = camera.bev_pool(depth, feats, plan)
+    want = camera.bev_pool_reference(depth.double(), feats.double(), geometry, **BOUNDS)
+    tol = {torch.float32: dict(rtol=1e-5, atol=1e-5), torch.float16: dict(rtol=2e-3, atol=1e-3), torch.bfloat16: dict(rtol=1e-2, atol=1e-2)}
+    torch.testing.assert_close(got.double(), want, **tol[dtype])
+    monkeypatch.setattr(camera, "_staged", lambda *args: False)
+    torch.testing.assert_close(got, camera.bev_pool(depth, feats, plan))
+
+
+@requires_cuda
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("shape", [(1, 6, 80, 32, 88), (2, 3, 5, 7, 9), (1, 1, 33, 1, 65)])
+def test_channels_last_transpose_on_cuda(dtype, shape, monkeypatch):
+    """Contiguous CUDA feats go channels-last by the tiled transpose: whole and partial 32 x 32 tiles, several planes;
+    the values are torch's copy's, the gradient passes through unchanged."""
+    monkeypatch.setattr(camera, "STAGED_FORWARD", True)
+    feats = torch.randn(shape, generator=torch.Generator().manual_seed(2)).to(dtype).cuda().requires_grad_(True)
+    rows = camera._channels_last(feats)
+    assert "channels_last" in type(rows.grad_fn).__name__  # the op's, not torch's copy (a PermuteBackward)
+    assert rows.permute(0, 1, 3, 4, 2).is_contiguous() and torch.equal(rows, feats)
+    grad = torch.randn(shape, generator=torch.Generator().manual_seed(3)).to(dtype).cuda()
+    (got,) = torch.autograd.grad(rows, feats, grad)
+    assert torch.equal(got, grad)
+    torch.library.opcheck(camera._channels_last_op, (feats.detach(),))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])

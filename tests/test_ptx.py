@@ -23,7 +23,8 @@ pytestmark = pytest.mark.skipif(not _nvrtc_sm90(), reason="Warp's NVRTC cannot c
 @pytest.fixture(scope="module")
 def forward_overloads():
     """bev_pool_forward's overloads by their feature vector type, compiled once for the module's tests."""
-    return {o.array_types[-1]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward")}
+    return {o.array_types[-1]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward")
+            if not o.name.startswith("bev_pool_forward_staged")}
 
 
 def test_bev_pool_forward_reads_feature_rows_as_vectors(forward_overloads):
@@ -52,8 +53,24 @@ def test_bev_pool_forward_registers_allow_six_blocks(forward_overloads):
     """Every overload's register count is read from the cubin, and the float32 and float16 forwards take at most
     40 registers a thread, so an SM holds 6 blocks of 256 threads (75% occupancy; ncu read 40 on the H100, and
     the loop waits on loads, so fewer threads in flight cost time); 41-48 registers would leave 5 blocks."""
-    registers = kernel_registers("attbev_warp.kernels.frustum", "bev_pool_forward")
+    registers = {name: n for name, n in kernel_registers("attbev_warp.kernels.frustum", "bev_pool_forward").items()
+                 if not name.startswith("bev_pool_forward_staged")}
     assert set(registers) == {o.name for o in forward_overloads.values()}, sorted(registers)
     assert all(0 < n <= 255 for n in registers.values()), registers
     for vec in ("wp::vec_t<4, wp::float32>", "wp::vec_t<4, wp::float16>"):
         assert registers[forward_overloads[vec].name] <= 40, (vec, registers)
+
+
+def test_staged_forward_sums_eight_points_with_one_feature_load_each():
+    """The staged forward's loop (a native snippet in kernels/frustum.py) reads 8 staged (row, depth) pairs from
+    shared memory and loads the 8 points' feature vectors with one vector load each (16 bytes for float32, 8 for
+    the half types), and nothing else from global memory; the staging block loads 4 points' two ranks and depth."""
+    want = {"wp::vec_t<4, wp::float32>": "ld.global.nc.v4.s32", "wp::vec_t<4, wp::float16>": "ld.global.nc.v2.s32",
+            "wp::vec_t<4, wp::bfloat16>": "ld.global.nc.v2.s32"}
+    overloads = {o.array_types[2]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward_staged")}
+    assert set(overloads) == set(want), sorted(overloads)
+    for vec, load in want.items():
+        blocks = overloads[vec].blocks.values()
+        loop = [ins for ins in blocks if global_ops(ins, "ld.global") == Counter({load: 8})]
+        assert loop and sum(i.startswith("ld.shared.v2") for i in loop[0]) == 8, vec
+        assert any(sum(global_ops(ins, "ld.global").values()) == 12 for ins in blocks), vec

@@ -123,8 +123,9 @@ def array(t: torch.Tensor, dtype=None) -> wp.array:
 _recorded = threading.local()  # per thread: a recorded launch is mutated on every call
 
 
-def launch(kernel, dim, inputs, outputs, like: torch.Tensor) -> None:
-    """Launch ``kernel`` on ``like``'s device; ``inputs``/``outputs`` mix tensors (wrapped here) and scalars.
+def launch(kernel, dim, inputs, outputs, like: torch.Tensor, block_dim: int = 256) -> None:
+    """Launch ``kernel`` on ``like``'s device; ``inputs``/``outputs`` mix tensors (wrapped here) and scalars;
+    ``block_dim`` threads a CUDA block.
 
     The first launch of a kernel on a device goes through ``wp.launch`` (which
     checks every argument's type) and is recorded; later ones only swap the
@@ -140,12 +141,11 @@ def launch(kernel, dim, inputs, outputs, like: torch.Tensor) -> None:
     dtypes = tuple(a.dtype for a in values if isinstance(a, torch.Tensor))
     args = [arg(a) if isinstance(a, torch.Tensor) else a for a in values]
     cache = _recorded.__dict__.setdefault("launches", {})
-    key = (kernel, dev.alias)
+    key = (kernel, dev.alias, block_dim)
     entry = cache.get(key)
     if entry is None:
-        cmd = wp.launch(
-            kernel, dim=dim, inputs=args[: len(inputs)], outputs=args[len(inputs) :], device=dev, record_cmd=True
-        )
+        cmd = wp.launch(kernel, dim=dim, inputs=args[: len(inputs)], outputs=args[len(inputs) :], device=dev,
+                        block_dim=block_dim, record_cmd=True)
         cache[key] = (cmd, dtypes)
     else:
         cmd, recorded = entry

@@ -20,6 +20,7 @@ point up to one cell *below* the lower bound lands in cell 0; pass
 from __future__ import annotations
 
 import functools
+import os
 from typing import List, NamedTuple, Sequence, Tuple
 
 import torch
@@ -422,12 +423,43 @@ def _(geometry, lo, size, counts, exact_bevfusion):
 
 # --- bev_pool -----------------------------------------------------------------------------
 
+# Two CUDA paths of bev_pool that have not yet run on a GPU (written on 2026-12-21, a session whose device time went on
+# refused starts), so they are off unless ATTBEV_STAGED_FORWARD=1 is set when this module is imported: the staged
+# forward (kernels/frustum.py bev_pool_forward_staged, the design that ran 10% faster than the cell-chunk loop in CUDA
+# C) and the tiled channels-last transpose (transpose_planes). Their CUDA tests switch them on; time them against the
+# default (bench/RESULTS.md) before making them the default.
+STAGED_FORWARD = os.environ.get("ATTBEV_STAGED_FORWARD", "0") == "1"
+
 
 def _channels_last(feats: Tensor) -> Tensor:
-    """feats [B, N, C, fH, fW] with channels-last storage ([B, N, fH, fW, C] in memory): read in place if it is."""
+    """feats [B, N, C, fH, fW] with channels-last storage ([B, N, fH, fW, C] in memory): read in place if it is; with
+    STAGED_FORWARD a contiguous CUDA tensor by one tiled transpose (:func:`_channels_last_op`), else by torch's copy."""
     if feats.permute(0, 1, 3, 4, 2).is_contiguous():
         return feats
+    if STAGED_FORWARD and feats.device.type == "cuda" and feats.is_contiguous():
+        return _mode.call(_channels_last_op, feats)
     return feats.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+
+
+@_mode.custom_op("attbev::channels_last")
+def _channels_last_op(feats: Tensor) -> Tensor:
+    """Contiguous CUDA feats [B, N, C, fH, fW], the same values in channels-last storage (kernels/frustum.py
+    transpose_planes: torch's permuted copy took ~9 us of the real rig's forward on the H100 and H200)."""
+    b, n, c, h, w = feats.shape
+    rows = feats.new_empty((b, n, h, w, c))
+    tiles = b * n * -(-c // 32) * -(-(h * w) // 32)
+    _warp.launch(K.TRANSPOSE_PLANES[_warp.wp_dtype(feats.dtype)], tiles * K.TRANSPOSE_BLOCK, [feats.view(-1), c, h * w],
+                 [rows.view(-1)], feats, block_dim=K.TRANSPOSE_BLOCK)
+    return rows.permute(0, 1, 4, 2, 3)
+
+
+@_channels_last_op.register_fake
+def _(feats):
+    b, n, c, h, w = feats.shape
+    return feats.new_empty((b, n, h, w, c)).permute(0, 1, 4, 2, 3)
+
+
+_mode.register_autograd(_channels_last_op, lambda ctx, grad: grad, lambda ctx, inputs, output: None)
 
 
 def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
@@ -505,6 +537,13 @@ def _vec4_rows(t: Tensor, channels: int) -> Tensor:
     return rows if _warp.aligned(rows, min(rows.shape[1] * rows.element_size(), 16)) else rows.clone()
 
 
+def _staged(depth: Tensor, c: int, out_inner: int) -> bool:
+    """Whether the forward takes kernels/frustum.py's bev_pool_forward_staged (switched on, CUDA, half types or float32,
+    cell-major rows of whole 4-vectors, blocks of at most 1,024 threads) rather than bev_pool_forward."""
+    return (STAGED_FORWARD and depth.device.type == "cuda" and depth.dtype != torch.float64 and c % 4 == 0
+            and out_inner == 1 and K.STAGED_CHUNKS * c // 4 <= 1024)
+
+
 @_mode.custom_op("attbev::bev_pool")
 def _bev_pool_op(
     depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, chunk_start: Tensor, chunk_length: Tensor,
@@ -521,11 +560,18 @@ def _bev_pool_op(
     partial = depth.new_empty((pool_slots, c), dtype=_checks.accumulator_dtype(depth.dtype))
     rows = _vec4_rows(feats, c)  # held until the launch is queued (a descriptor does not keep its tensor alive)
     wt = _warp.wp_dtype(depth.dtype)
-    _warp.launch(
-        K.BEV_POOL_FORWARD[wt], (chunk_start.shape[0], -(-c // 4)),
-        [_flat(depth), _warp.arg(rows, 1), ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest, c, out_inner],
-        [out.view(-1), partial.view(-1)], depth,
-    )
+    chunks, c4 = chunk_start.shape[0], -(-c // 4)
+    schedule_args = [ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest]
+    if _staged(depth, c, out_inner):
+        per_block = K.STAGED_CHUNKS * c4
+        _warp.launch(
+            K.BEV_POOL_FORWARD_STAGED[wt], -(-chunks // K.STAGED_CHUNKS) * per_block,
+            [_flat(depth), _warp.arg(rows, 1), *schedule_args, chunks, c4],
+            [_warp.arg(out.view(-1, 4), 1), _warp.arg(partial.view(-1, 4), 1)], depth, block_dim=per_block,
+        )
+    else:
+        _warp.launch(K.BEV_POOL_FORWARD[wt], (chunks, c4), [_flat(depth), _warp.arg(rows, 1), *schedule_args, c, out_inner],
+                     [out.view(-1), partial.view(-1)], depth)
     _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
                  [partial.view(-1), run_slot, run_slots, run_dest, c, out_inner], [out.view(-1)], depth)
     return out

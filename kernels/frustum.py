@@ -388,10 +388,11 @@ def bev_pool_forward(
 # gathers in flight at once), then each sums its 4 channels reading the pairs there (a broadcast), so per point a
 # warp issues one global load (its feature vectors) where bev_pool_forward issues four, two of them behind the
 # others. On an H200 this design in CUDA C ran 63.4 us against the loop's 70.6 (bench/RESULTS.md, 2026-12-20); a
-# first port to Warp tiles ran 14 us slower (its staging loads behind branches and barriers), so it is written here
-# as the CUDA C it was measured as. Shared memory and barriers have no CPU form: the op launches it on CUDA only,
-# STAGED_CHUNKS chunks a block (blocks of STAGED_CHUNKS * c4 threads, the launch a whole number of blocks); a chunk
-# longer than STAGED_POINTS takes several rounds of staging, as many as its block's longest.
+# first port to Warp tiles ran 14 us slower (its PTX put the staging loads behind branches and barriers), so it is
+# written here as the CUDA C it was measured as (not yet timed as such: ops/camera.py STAGED_FORWARD). Shared memory
+# and barriers have no CPU form: the op launches it on CUDA only, STAGED_CHUNKS chunks a block (blocks of
+# STAGED_CHUNKS * c4 threads, the launch a whole number of blocks); a chunk longer than STAGED_POINTS takes several
+# rounds of staging, as many as its block's longest.
 STAGED_CHUNKS = 8
 STAGED_POINTS = 64
 

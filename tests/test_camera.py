@@ -167,7 +167,8 @@ def test_bev_pool_staged_forward_on_cuda(dtype, chunk, c, monkeypatch):
     assert camera._staged(depth, c, 1)
     got = camera.bev_pool(depth, feats, plan)
     want = camera.bev_pool_reference(depth.double(), feats.double(), geometry, **BOUNDS)
-    tol = {torch.float32: dict(rtol=1e-5, atol=1e-5), torch.float16: dict(rtol=2e-3, atol=1e-3), torch.bfloat16: dict(rtol=1e-2, atol=1e-2)}
+    tol = {torch.float32: dict(rtol=1e-5, atol=1e-5), torch.float16: dict(rtol=2e-3, atol=1e-3),
+           torch.bfloat16: dict(rtol=1e-2, atol=1e-2)}
     torch.testing.assert_close(got.double(), want, **tol[dtype])
     monkeypatch.setattr(camera, "_staged", lambda *args: False)
     torch.testing.assert_close(got, camera.bev_pool(depth, feats, plan))

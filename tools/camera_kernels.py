@@ -37,4 +37,5 @@ for name in names:
             camera.STAGED_FORWARD = staged
         for _ in range(3):
             cases[name]()
-        print(f"{name}{tag}: {what} {' / '.join(f'{timer(cases[name], dev, 30):.1f}' for _ in range(2))} us", flush=True)
+        times = " / ".join(f"{timer(cases[name], dev, 30):.1f}" for _ in range(2))
+        print(f"{name}{tag}: {what} {times} us", flush=True)

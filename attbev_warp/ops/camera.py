@@ -570,8 +570,9 @@ def _bev_pool_op(
             [_warp.arg(out.view(-1, 4), 1), _warp.arg(partial.view(-1, 4), 1)], depth, block_dim=per_block,
         )
     else:
-        _warp.launch(K.BEV_POOL_FORWARD[wt], (chunks, c4), [_flat(depth), _warp.arg(rows, 1), *schedule_args, c, out_inner],
-                     [out.view(-1), partial.view(-1)], depth)
+        _warp.launch(K.BEV_POOL_FORWARD[wt], (chunks, c4),
+                     [_flat(depth), _warp.arg(rows, 1), *schedule_args, c, out_inner], [out.view(-1), partial.view(-1)],
+                     depth)
     _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
                  [partial.view(-1), run_slot, run_slots, run_dest, c, out_inner], [out.view(-1)], depth)
     return out

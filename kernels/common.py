@@ -33,22 +33,46 @@ def takes_max(x: Any, best: Any) -> bool:
 _OFFSET = {"i": "i", "i, j": "static_cast<long long>(i) * a.shape[1] + j"}
 
 
+# CUDA C++ lambdas the snippets share: vector_load(p) reads the value at p, vector_store(p, v) writes v's bytes there;
+# an 8- or 16-byte value with one instruction (ld.global.nc.v2 / v4 through the read-only cache, st.global.v2 / v4),
+# other sizes as they are. Bits go through int2 / int4 (memcpy), since a wp vector has only its scalar's alignment.
+VECTOR_ACCESS = """
+    auto vector_load = [](const auto* p) {
+        using V = decltype(wp::add(*p, *p));
+        V v;
+        if constexpr (sizeof(V) == 16) {
+            const int4 bits = __ldg(reinterpret_cast<const int4*>(p));
+            memcpy(&v, &bits, 16);
+        } else if constexpr (sizeof(V) == 8) {
+            const int2 bits = __ldg(reinterpret_cast<const int2*>(p));
+            memcpy(&v, &bits, 8);
+        } else {
+            v = *p;
+        }
+        return v;
+    };
+    auto vector_store = [](auto* p, auto v) {
+        if constexpr (sizeof(v) == 16) {
+            int4 bits;
+            memcpy(&bits, &v, 16);
+            *reinterpret_cast<int4*>(p) = bits;
+        } else if constexpr (sizeof(v) == 8) {
+            int2 bits;
+            memcpy(&bits, &v, 8);
+            *reinterpret_cast<int2*>(p) = bits;
+        } else {
+            memcpy(p, &v, sizeof(v));  // compiled for every caller's types (no template to discard it); not taken
+        }
+    };
+"""
+
+
 def _load_snippet(index: str) -> str:
     return f"""
     auto p = a.data + {_OFFSET[index]};
 #if defined(__CUDA_ARCH__)
-    using V = decltype(wp::add(*p, *p));
-    V v;
-    if constexpr (sizeof(V) == 16) {{
-        const int4 bits = __ldg(reinterpret_cast<const int4*>(p));
-        memcpy(&v, &bits, 16);
-    }} else if constexpr (sizeof(V) == 8) {{
-        const int2 bits = __ldg(reinterpret_cast<const int2*>(p));
-        memcpy(&v, &bits, 8);
-    }} else {{
-        v = *p;
-    }}
-    return v;
+{VECTOR_ACCESS}
+    return vector_load(p);
 #else
     return *p;
 #endif
@@ -60,14 +84,9 @@ def _store_snippet(index: str, element_wise: str = "*p = v;") -> str:
     return f"""
     auto p = a.data + {_OFFSET[index]};
 #if defined(__CUDA_ARCH__)
-    if constexpr (sizeof(v) == 16) {{
-        int4 bits;
-        memcpy(&bits, &v, 16);
-        *reinterpret_cast<int4*>(p) = bits;
-    }} else if constexpr (sizeof(v) == 8) {{
-        int2 bits;
-        memcpy(&bits, &v, 8);
-        *reinterpret_cast<int2*>(p) = bits;
+{VECTOR_ACCESS}
+    if constexpr (sizeof(v) == 16 || sizeof(v) == 8) {{
+        vector_store(p, v);
     }} else {{
         {element_wise}
     }}

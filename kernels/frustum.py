@@ -17,7 +17,8 @@ from typing import Any
 
 import warp as wp
 
-from .common import DATA_ACCUMULATOR_TYPES, VEC4_TYPES, load_item, load_vector, store_four, warp_sum
+from .common import (DATA_ACCUMULATOR_TYPES, VEC4_TYPES, VECTOR_ACCESS, load_item, load_vector, store_four,
+                     warp_sum)
 
 # Backward kernels are written out; Warp's adjoints are never generated.
 wp.set_module_options({"enable_backward": False})
@@ -405,29 +406,11 @@ _STAGED_FORWARD = """
     const int lc = threadIdx.x / c4, g = threadIdx.x - lc * c4;
     const int j = blockIdx.x * (blockDim.x / c4) + lc;
     int2* mine = staged + lc * POINTS;
+@VECTOR_ACCESS@
     auto feature = [&](int row) {  // one 16- / 8-byte read-only load of a 4-vector, widened to float
-        V v;
-        if constexpr (sizeof(V) == 16) {
-            const int4 bits = __ldg(reinterpret_cast<const int4*>(feats.data + row));
-            memcpy(&v, &bits, 16);
-        } else {
-            const int2 bits = __ldg(reinterpret_cast<const int2*>(feats.data + row));
-            memcpy(&v, &bits, 8);
-        }
+        const V v = vector_load(feats.data + row);
         return make_float4(static_cast<float>(v.c[0]), static_cast<float>(v.c[1]), static_cast<float>(v.c[2]),
                            static_cast<float>(v.c[3]));
-    };
-    auto store = [](auto* p, auto v) {  // one 16- / 8-byte store (wp vectors have their scalar's alignment)
-        static_assert(sizeof(v) == 16 || sizeof(v) == 8);
-        if constexpr (sizeof(v) == 16) {
-            int4 bits;
-            memcpy(&bits, &v, 16);
-            *reinterpret_cast<int4*>(p) = bits;
-        } else {
-            int2 bits;
-            memcpy(&bits, &v, 8);
-            *reinterpret_cast<int2*>(p) = bits;
-        }
     };
     auto add = [](float4& acc, int2 e, float4 f) {
         const float d = __int_as_float(e.y);
@@ -467,13 +450,14 @@ _STAGED_FORWARD = """
         if (dest >= 0) {
             V r;
             r.c[0] = T(acc.x); r.c[1] = T(acc.y); r.c[2] = T(acc.z); r.c[3] = T(acc.w);
-            store(out.data + dest * c4 + g, r);
+            vector_store(out.data + dest * c4 + g, r);
         } else {
-            store(partial.data + (-1 - dest) * c4 + g, wp::vec4(acc.x, acc.y, acc.z, acc.w));
+            vector_store(partial.data + (-1 - dest) * c4 + g, wp::vec4(acc.x, acc.y, acc.z, acc.w));
         }
     }
 #endif
-""".replace("@CHUNKS@", str(STAGED_CHUNKS)).replace("@POINTS@", str(STAGED_POINTS))
+""".replace("@CHUNKS@", str(STAGED_CHUNKS)).replace("@POINTS@", str(STAGED_POINTS)).replace(
+    "@VECTOR_ACCESS@", VECTOR_ACCESS)
 
 for _t in (wp.float16, wp.bfloat16, wp.float32):
 

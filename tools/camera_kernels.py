@@ -24,17 +24,22 @@ names = ["bev_pool fwd", "bev_pool fwd channels-last feats (vs v2-style)", "bev_
 print(attbev_warp.__file__, torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu")
 settings = [False, True] if hasattr(camera, "STAGED_FORWARD") else [None]
 timer, what = (time_kernels, "kernels") if dev.type == "cuda" else (time_wall, "wall")
+
+
+def use(staged) -> str:
+    """Set camera.STAGED_FORWARD (a build that has it) and return the tag of the figures taken with it."""
+    if staged is None:
+        return ""
+    camera.STAGED_FORWARD = staged
+    return f" [staged {'on' if staged else 'off'}]"
+
+
 for staged in settings:
-    tag = "" if staged is None else f" [staged {'on' if staged else 'off'}]"
-    if staged is not None:
-        camera.STAGED_FORWARD = staged
-    print(f"checksums{tag} (float64 sums of the float32 / float16 forwards):",
+    print(f"checksums{use(staged)} (float64 sums of the float32 / float16 forwards):",
           *(float(cases[n]().double().sum()) for n in names[1:3]))
 for name in names:
     for staged in settings:
-        tag = "" if staged is None else f" [staged {'on' if staged else 'off'}]"
-        if staged is not None:
-            camera.STAGED_FORWARD = staged
+        tag = use(staged)
         for _ in range(3):
             cases[name]()
         times = " / ".join(f"{timer(cases[name], dev, 30):.1f}" for _ in range(2))

@@ -54,8 +54,9 @@ def _compile(module: str, kernel: str, arch: int, tmp: str, use_ptx: bool) -> Pa
 
 
 def _entry(kernel: str) -> str:
-    """The pattern of the CUDA entry names of ``kernel``'s overloads (Warp appends a hash per overload)."""
-    return re.escape(kernel) + r"_\w+_cuda_kernel_forward"
+    """The pattern of the CUDA entry names of ``kernel``'s overloads: Warp appends a hex hash per overload (so
+    ``bev_pool_forward`` does not match ``bev_pool_forward_staged``'s entries)."""
+    return re.escape(kernel) + r"_[0-9a-f]+_cuda_kernel_forward"
 
 
 def kernel_ptx(module: str, kernel: str, arch: int = 90) -> list[Overload]:

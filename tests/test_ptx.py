@@ -23,8 +23,7 @@ pytestmark = pytest.mark.skipif(not _nvrtc_sm90(), reason="Warp's NVRTC cannot c
 @pytest.fixture(scope="module")
 def forward_overloads():
     """bev_pool_forward's overloads by their feature vector type, compiled once for the module's tests."""
-    return {o.array_types[-1]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward")
-            if not o.name.startswith("bev_pool_forward_staged")}
+    return {o.array_types[-1]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward")}
 
 
 def test_bev_pool_forward_reads_feature_rows_as_vectors(forward_overloads):
@@ -53,8 +52,7 @@ def test_bev_pool_forward_registers_allow_six_blocks(forward_overloads):
     """Every overload's register count is read from the cubin, and the float32 and float16 forwards take at most
     40 registers a thread, so an SM holds 6 blocks of 256 threads (75% occupancy; ncu read 40 on the H100, and
     the loop waits on loads, so fewer threads in flight cost time); 41-48 registers would leave 5 blocks."""
-    registers = {name: n for name, n in kernel_registers("attbev_warp.kernels.frustum", "bev_pool_forward").items()
-                 if not name.startswith("bev_pool_forward_staged")}
+    registers = kernel_registers("attbev_warp.kernels.frustum", "bev_pool_forward")
     assert set(registers) == {o.name for o in forward_overloads.values()}, sorted(registers)
     assert all(0 < n <= 255 for n in registers.values()), registers
     for vec in ("wp::vec_t<4, wp::float32>", "wp::vec_t<4, wp::float16>"):

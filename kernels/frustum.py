@@ -396,6 +396,8 @@ def bev_pool_forward(
 # rounds of staging, as many as its block's longest.
 STAGED_CHUNKS = 8
 STAGED_POINTS = 64
+# the data types summed in float32 (the snippet's accumulator and partial rows)
+STAGED_TYPES = tuple(t for t, a in DATA_ACCUMULATOR_TYPES if a is wp.float32)
 
 _STAGED_FORWARD = """
 #if defined(__CUDA_ARCH__)
@@ -459,7 +461,7 @@ _STAGED_FORWARD = """
 """.replace("@CHUNKS@", str(STAGED_CHUNKS)).replace("@POINTS@", str(STAGED_POINTS)).replace(
     "@VECTOR_ACCESS@", VECTOR_ACCESS)
 
-for _t in (wp.float16, wp.bfloat16, wp.float32):
+for _t in STAGED_TYPES:
 
     @wp.func_native(_STAGED_FORWARD)
     def staged_chunk_sums(
@@ -523,7 +525,7 @@ _TRANSPOSE_PLANES = """
 """
 TRANSPOSE_BLOCK = 256
 
-for _t in (wp.float16, wp.bfloat16, wp.float32, wp.float64):
+for _t, _ in DATA_ACCUMULATOR_TYPES:
 
     @wp.func_native(_TRANSPOSE_PLANES)
     def transpose_tile(src: wp.array[_t], channels: int, pixels: int, dst: wp.array[_t]): ...
@@ -835,11 +837,11 @@ BEV_POOL_FORWARD = {
 BEV_POOL_FORWARD_STAGED = {
     t: wp.overload(bev_pool_forward_staged, {"depth": wp.array[t], "feats": wp.array[VEC4_TYPES[t]],
                                              "out": wp.array[VEC4_TYPES[t]]})
-    for t in (wp.float16, wp.bfloat16, wp.float32)
+    for t in STAGED_TYPES
 }
 TRANSPOSE_PLANES = {
     t: wp.overload(transpose_planes, {"src": wp.array[t], "dst": wp.array[t]})
-    for t in (wp.float16, wp.bfloat16, wp.float32, wp.float64)
+    for t, _ in DATA_ACCUMULATOR_TYPES
 }
 SUM_CHUNK_PARTIALS = {
     t: wp.overload(sum_chunk_partials, {"partial": wp.array[a], "out": wp.array[t]})

@@ -540,8 +540,8 @@ def _vec4_rows(t: Tensor, channels: int) -> Tensor:
 def _staged(depth: Tensor, c: int, out_inner: int) -> bool:
     """Whether the forward takes kernels/frustum.py's bev_pool_forward_staged (switched on, CUDA, half types or float32,
     cell-major rows of whole 4-vectors, blocks of at most 1,024 threads) rather than bev_pool_forward."""
-    return (STAGED_FORWARD and depth.device.type == "cuda" and depth.dtype != torch.float64 and c % 4 == 0
-            and out_inner == 1 and K.STAGED_CHUNKS * c // 4 <= 1024)
+    return (STAGED_FORWARD and depth.device.type == "cuda" and _warp.wp_dtype(depth.dtype) in K.BEV_POOL_FORWARD_STAGED
+            and c % 4 == 0 and out_inner == 1 and K.STAGED_CHUNKS * c // 4 <= 1024)
 
 
 @_mode.custom_op("attbev::bev_pool")

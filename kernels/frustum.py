@@ -390,7 +390,7 @@ def bev_pool_forward(
 # warp issues one global load (its feature vectors) where bev_pool_forward issues four, two of them behind the
 # others. On an H200 this design in CUDA C ran 63.4 us against the loop's 70.6 (bench/RESULTS.md, 2026-12-20); a
 # first port to Warp tiles ran 14 us slower (its PTX put the staging loads behind branches and barriers), so it is
-# written here as the CUDA C it was measured as (not yet timed as such: ops/camera.py STAGED_FORWARD). Shared memory
+# written here as the CUDA C it was measured as (not yet timed as such: ops/camera.py CUDA_FORWARD "staged"). Shared memory
 # and barriers have no CPU form: the op launches it on CUDA only, STAGED_CHUNKS chunks a block (blocks of
 # STAGED_CHUNKS * c4 threads, the launch a whole number of blocks); a chunk longer than STAGED_POINTS takes several
 # rounds of staging, as many as its block's longest.
@@ -542,6 +542,124 @@ def transpose_planes(
     """dst[plane, p, c] = src[plane, c, p] (flat, contiguous): a block of TRANSPOSE_BLOCK threads per 32 x 32 tile,
     tiles numbered (plane, channel tile, pixel tile) with the pixel tile fastest."""
     transpose_tile(src, channels, pixels, dst)
+
+
+# bev_pool's CUDA forward by segment tiles (ops/camera.py segment_tiles; CUDA_FORWARD = "tiles"). With one z cell
+# the fH rows of a frustum line (one camera, depth bin and pixel column) land in a few BEV cells, each a *segment*
+# (on the real rig 121k segments of 13 points, against 1.6M points). The segments of one pixel column share its fH
+# feature rows, so a tile of up to TILE_SEGMENTS of them is a small matrix product: its weights [fH, segments]
+# (the depth of the segment's point in row v, 0 where the row is not the segment's) times the column's features
+# [fH, C]. A block per tile stages both in shared memory (each depth value and feature row read from global
+# memory once a tile, where the cell chunks read a point's feature row and depth per 4 channels), then each thread
+# sums 4 segments x 4 channels over the rows (two shared 16-byte loads per 16 FMAs). A segment that is its cell's
+# only one writes the cell; the others write slots that sum_chunk_partials adds up per cell in segment order (a
+# fixed order: deterministic), and it writes zeros to the empty cells. CUDA only, as the staged forward.
+TILE_SEGMENTS = 64
+TILE_ROWS = 32  # a segment's rows are one bit each of an int32
+TILE_MAX_C4 = 32  # the staged feature rows: at most 128 channels
+
+_TILE_FORWARD = """
+#if defined(__CUDA_ARCH__)
+    using T = decltype(wp::add(*depth.data, *depth.data));
+    using V = decltype(wp::add(*feats.data, *feats.data));  // 4 channels of T: 16 or 8 bytes
+    constexpr int SEGMENTS = @SEGMENTS@, ROWS = @ROWS@, MAX_C4 = @MAX_C4@;
+    __shared__ float4 weight[ROWS][SEGMENTS / 4];  // weight[v][s / 4] component s % 4: segment s's depth in row v
+    __shared__ float4 feature[ROWS][MAX_C4];  // the column's feature rows, as float
+    __shared__ unsigned int seg_rows[SEGMENTS];
+    __shared__ int seg_depth[SEGMENTS];
+@VECTOR_ACCESS@
+    const int tile = blockIdx.x, threads = blockDim.x;
+    const int first = __ldg(tile_first.data + tile), count = __ldg(tile_count.data + tile);
+    const int pixel = __ldg(tile_pixel.data + tile);
+    for (int s = threadIdx.x; s < SEGMENTS; s += threads) {
+        seg_rows[s] = s < count ? static_cast<unsigned int>(__ldg(segment_rows.data + first + s)) : 0u;
+        seg_depth[s] = s < count ? __ldg(segment_depth.data + first + s) : 0;
+    }
+    for (int i = threadIdx.x; i < rows * c4; i += threads) {
+        const int v = i / c4, g = i - v * c4;
+        const V f = vector_load(feats.data + (pixel + v * columns) * c4 + g);
+        feature[v][g] = make_float4(static_cast<float>(f.c[0]), static_cast<float>(f.c[1]),
+                                    static_cast<float>(f.c[2]), static_cast<float>(f.c[3]));
+    }
+    __syncthreads();
+    float* w = &weight[0][0].x;
+    for (int i = threadIdx.x; i < rows * SEGMENTS; i += threads) {  // segment fastest: no bank conflicts
+        const int v = i / SEGMENTS, s = i - v * SEGMENTS;
+        w[i] = (seg_rows[s] >> v) & 1u ? static_cast<float>(depth.data[seg_depth[s] + v * columns]) : 0.f;
+    }
+    __syncthreads();
+    const int q = threadIdx.x / c4, g = threadIdx.x - q * c4;  // segments 4q .. 4q + 3, channels 4g .. 4g + 3
+    float4 acc[4];
+#pragma unroll
+    for (int k = 0; k < 4; ++k) acc[k] = make_float4(0.f, 0.f, 0.f, 0.f);
+#pragma unroll 4
+    for (int v = 0; v < rows; ++v) {
+        const float4 a = weight[v][q], f = feature[v][g];
+        const float ak[4] = {a.x, a.y, a.z, a.w};
+#pragma unroll
+        for (int k = 0; k < 4; ++k) {
+            acc[k].x += ak[k] * f.x; acc[k].y += ak[k] * f.y; acc[k].z += ak[k] * f.z; acc[k].w += ak[k] * f.w;
+        }
+    }
+#pragma unroll
+    for (int k = 0; k < 4; ++k) {
+        if (4 * q + k < count) {
+            const int dest = __ldg(segment_dest.data + first + 4 * q + k);
+            if (dest >= 0) {
+                V r;
+                r.c[0] = T(acc[k].x); r.c[1] = T(acc[k].y); r.c[2] = T(acc[k].z); r.c[3] = T(acc[k].w);
+                vector_store(out.data + dest * c4 + g, r);
+            } else {
+                vector_store(partial.data + (-1 - dest) * c4 + g, wp::vec4(acc[k].x, acc[k].y, acc[k].z, acc[k].w));
+            }
+        }
+    }
+#endif
+""".replace("@SEGMENTS@", str(TILE_SEGMENTS)).replace("@ROWS@", str(TILE_ROWS)).replace(
+    "@MAX_C4@", str(TILE_MAX_C4)).replace("@VECTOR_ACCESS@", VECTOR_ACCESS)
+
+for _t in STAGED_TYPES:
+
+    @wp.func_native(_TILE_FORWARD)
+    def tile_sums(
+        depth: wp.array[_t],
+        feats: wp.array[VEC4_TYPES[_t]],
+        segment_rows: wp.array[wp.int32],
+        segment_depth: wp.array[wp.int32],
+        segment_dest: wp.array[wp.int32],
+        tile_first: wp.array[wp.int32],
+        tile_count: wp.array[wp.int32],
+        tile_pixel: wp.array[wp.int32],
+        rows: int,
+        columns: int,
+        c4: int,
+        out: wp.array[VEC4_TYPES[_t]],
+        partial: wp.array[wp.vec4f],
+    ): ...
+
+
+@wp.kernel
+def bev_pool_forward_tiles(
+    depth: wp.array[Any],
+    feats: wp.array[Any],
+    segment_rows: wp.array[wp.int32],
+    segment_depth: wp.array[wp.int32],
+    segment_dest: wp.array[wp.int32],
+    tile_first: wp.array[wp.int32],
+    tile_count: wp.array[wp.int32],
+    tile_pixel: wp.array[wp.int32],
+    rows: int,
+    columns: int,
+    c4: int,
+    # outputs
+    out: wp.array[Any],
+    partial: wp.array[wp.vec4f],
+):
+    """The segment sums of one tile a block (blocks of TILE_SEGMENTS / 4 * c4 threads, c4 <= TILE_MAX_C4, rows =
+    fH <= TILE_ROWS, columns = fW): depth flat [B, N, D, fH, fW] of dtype T, feats channels-last rows [pixels * c4]
+    4-vectors of T; out cell-major [cells * c4] 4-vectors of T, partial [slots * c4] float32."""
+    tile_sums(depth, feats, segment_rows, segment_depth, segment_dest, tile_first, tile_count, tile_pixel, rows,
+              columns, c4, out, partial)
 
 
 @wp.kernel
@@ -837,6 +955,11 @@ BEV_POOL_FORWARD = {
 BEV_POOL_FORWARD_STAGED = {
     t: wp.overload(bev_pool_forward_staged, {"depth": wp.array[t], "feats": wp.array[VEC4_TYPES[t]],
                                              "out": wp.array[VEC4_TYPES[t]]})
+    for t in STAGED_TYPES
+}
+BEV_POOL_FORWARD_TILES = {
+    t: wp.overload(bev_pool_forward_tiles, {"depth": wp.array[t], "feats": wp.array[VEC4_TYPES[t]],
+                                            "out": wp.array[VEC4_TYPES[t]]})
     for t in STAGED_TYPES
 }
 TRANSPOSE_PLANES = {

@@ -238,6 +238,81 @@ def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int, destina
 DEFAULT_CHUNK = 64  # points per thread: the H100 sweep in bench/RESULTS.md (8..1024) found 64 as fast as unchunked
 
 
+class SegmentTiles(NamedTuple):
+    """The CUDA forward's segments of a one-z-cell plan (kernels/frustum.py bev_pool_forward_tiles): a segment is the
+    kept points of one frustum line (camera, depth bin, pixel column; its fH <= 32 rows) in one BEV cell.
+
+    * segment_rows int32 [S]: bit v set when row v of the line is one of the segment's points.
+    * segment_depth int32 [S]: flat depth index of the line's row 0 (row v: + v * fW).
+    * segment_dest int32 [S]: its cell (the cell's only segment) or ``-1 - slot``.
+    * tile_first / tile_count / tile_pixel int32 [T]: a tile's segments ``[first, first + count)``, at most
+      ``kernels.frustum.TILE_SEGMENTS``, all of one pixel column, whose row 0 is flat pixel ``tile_pixel``.
+    * run_slot / run_slots / run_dest int32 [R]: the cells of several segments (their slots, consecutive, in
+      segment order) and the empty cells (0 slots: zeros), ascending.
+    * slots: the number of slots.
+
+    Segments come in (camera, column, depth bin, cell) order; a cell's slots in that order too.
+    """
+
+    segment_rows: Tensor
+    segment_depth: Tensor
+    segment_dest: Tensor
+    tile_first: Tensor
+    tile_count: Tensor
+    tile_pixel: Tensor
+    run_slot: Tensor
+    run_slots: Tensor
+    run_dest: Tensor
+    slots: int
+
+    def to(self, device) -> "SegmentTiles":
+        return SegmentTiles(*(t.to(device) for t in self[:9]), self.slots)
+
+
+def segment_tiles(ranks_depth: Tensor, ranks_bev: Tensor, depth_shape: Sequence[int], cells: int) -> SegmentTiles:
+    """The :class:`SegmentTiles` of a plan's kept points (``ranks_depth`` / ``ranks_bev``, sorted by cell, stable)
+    on ``cells`` BEV cells (one z cell: a line's rows then fall in a few cells). torch ops and one Warp launch on
+    the ranks' device; four host syncs read the sizes."""
+    _, _, d, fh, fw = depth_shape
+    if fh > K.TILE_ROWS:
+        raise ValueError(f"segment tiles need fH <= {K.TILE_ROWS} (a row a bit), got depth_shape {list(depth_shape)}")
+    i32, dev = torch.int32, ranks_depth.device
+    line = ray_order(ranks_depth, depth_shape)
+    by_line = torch.sort(line, stable=True).indices  # the ranks are sorted by cell: now by (line, cell)
+    q, cell, line = ranks_depth[by_line].long(), ranks_bev[by_line].long(), line[by_line].long()
+    head = torch.ones_like(q, dtype=torch.bool)
+    head[1:] = (line[1:] != line[:-1]) | (cell[1:] != cell[:-1])
+    first = torch.nonzero(head).squeeze(1)
+    segments = first.shape[0]
+    row = q // fw % fh
+    # a segment's rows are distinct, so the sum of their bits is their OR; bit 31 taken to int32's sign bit
+    bits = torch.zeros(segments, dtype=torch.int64, device=dev).index_add_(0, torch.cumsum(head, 0) - 1, 1 << row)
+    segment_rows = torch.where(bits >= 2**31, bits - 2**32, bits)
+    segment_depth = q[first] - row[first] * fw
+    seg_cell, column = cell[first], line[first] // d  # column: (camera, pixel column) = camera * fW + u
+    index = torch.arange(segments, device=dev)
+    new_column = torch.ones_like(head[:segments])
+    new_column[1:] = column[1:] != column[:-1]
+    column_start = torch.cummax(torch.where(new_column, index, 0), 0).values
+    tile_first = torch.nonzero(new_column | ((index - column_start) % K.TILE_SEGMENTS == 0)).squeeze(1)
+    tile_count = torch.diff(tile_first, append=tile_first.new_tensor([segments]))
+    tile_column = column[tile_first]
+    tile_pixel = tile_column // fw * (fh * fw) + tile_column % fw
+    # destinations: a cell's only segment writes it; the segments of a cell of several write slots, in order
+    per_cell = torch.bincount(seg_cell, minlength=cells)
+    by_cell = torch.sort(seg_cell, stable=True).indices
+    shared = per_cell[seg_cell[by_cell]] > 1
+    slot = torch.cumsum(shared, 0) - shared.long()
+    segment_dest = torch.empty(segments, dtype=torch.int64, device=dev)
+    segment_dest[by_cell] = torch.where(shared, -1 - slot, seg_cell[by_cell])
+    run_dest = torch.nonzero(per_cell != 1).squeeze(1)
+    several = per_cell * (per_cell > 1)
+    run_slot = (torch.cumsum(several, 0) - several)[run_dest]
+    tensors = (segment_rows, segment_depth, segment_dest, tile_first, tile_count, tile_pixel, run_slot,
+               per_cell[run_dest], run_dest)
+    return SegmentTiles(*(t.to(i32) for t in tensors), int(shared.sum()))
+
+
 class BEVPoolPlan(NamedTuple):
     """Which frustum points reach which BEV cell, for a fixed calibration (tensors only; see :func:`bev_pool_plan`).
 
@@ -267,9 +342,13 @@ class BEVPoolPlan(NamedTuple):
     pool: Schedule
     depth_shape: tuple[int, int, int, int, int]
     bev_shape: tuple[int, int, int, int]
+    tiles: SegmentTiles | None = None
 
     def to(self, device) -> "BEVPoolPlan":
-        return BEVPoolPlan(*(t.to(device) for t in self[:10]), self.pool.to(device), self.depth_shape, self.bev_shape)
+        moved = BEVPoolPlan(*(t.to(device) for t in self[:10]), self.pool.to(device), self.depth_shape, self.bev_shape)
+        if self.tiles is not None:
+            return moved._replace(tiles=self.tiles.to(device))
+        return _with_tiles(moved)
 
     @property
     def device(self) -> torch.device:
@@ -278,8 +357,10 @@ class BEVPoolPlan(NamedTuple):
     def storage_key(self) -> tuple:
         """Address and size of each of the plan's tensors, with the schedule's slot count and completeness: what a
         CUDA graph of bev_pool over this plan depends on (it reads the tensors by address)."""
-        tensors = (*self[:10], *self.pool[:6])
-        return (*((t.data_ptr(), t.numel()) for t in tensors), self.pool.slots, self.pool.complete)
+        tiles = () if self.tiles is None else self.tiles[:9]
+        tensors = (*self[:10], *self.pool[:6], *tiles)
+        return (*((t.data_ptr(), t.numel()) for t in tensors), self.pool.slots, self.pool.complete,
+                None if self.tiles is None else self.tiles.slots)
 
     @property
     def pixel_groups(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -320,7 +401,16 @@ def bev_pool_plan(
     depth_shape = tuple(geometry.shape[:5])
     pool = schedule(starts, lengths, cells, chunk, b * counts[0] * counts[1] * counts[2],
                     ray_order(tensors[0][starts.long()], depth_shape))
-    return BEVPoolPlan(*tensors, pool, depth_shape, (b, counts[2], counts[0], counts[1]))
+    return _with_tiles(BEVPoolPlan(*tensors, pool, depth_shape, (b, counts[2], counts[0], counts[1])))
+
+
+def _with_tiles(plan: BEVPoolPlan) -> BEVPoolPlan:
+    """plan with its :class:`SegmentTiles` where the tile forward would take them (CUDA_FORWARD "tiles", a CUDA
+    plan of one z cell and fH <= 32 rows), else as it is."""
+    b, gz, gx, gy = plan.bev_shape
+    if CUDA_FORWARD != "tiles" or plan.device.type != "cuda" or gz != 1 or plan.depth_shape[3] > K.TILE_ROWS:
+        return plan
+    return plan._replace(tiles=segment_tiles(plan.ranks_depth, plan.ranks_bev, plan.depth_shape, b * gx * gy))
 
 
 def ray_order(ranks_depth: Tensor, depth_shape: Sequence[int]) -> Tensor:
@@ -423,20 +513,25 @@ def _(geometry, lo, size, counts, exact_bevfusion):
 
 # --- bev_pool -----------------------------------------------------------------------------
 
-# Two CUDA paths of bev_pool that have not yet run on a GPU (written on 2026-12-21, a session whose device time went on
-# refused starts), so they are off unless ATTBEV_STAGED_FORWARD=1 is set when this module is imported: the staged
-# forward (kernels/frustum.py bev_pool_forward_staged, the design that ran 10% faster than the cell-chunk loop in CUDA
-# C) and the tiled channels-last transpose (transpose_planes). Their CUDA tests switch them on; time them against the
-# default (bench/RESULTS.md) before making them the default.
-STAGED_FORWARD = os.environ.get("ATTBEV_STAGED_FORWARD", "0") == "1"
+# bev_pool's CUDA forward: "chunks" (bev_pool_forward, the measured default) or one of two designs that have not yet
+# run on a GPU (written in sessions whose device time went on refused starts): "staged" (bev_pool_forward_staged, the
+# design that ran 10% faster than the cell-chunk loop in CUDA C) and "tiles" (bev_pool_forward_tiles over the plan's
+# SegmentTiles, built with the plan when this is set). Either of the two also takes the tiled channels-last transpose
+# (transpose_planes). Read from ATTBEV_CUDA_FORWARD when this module is imported; their CUDA tests set it; time them
+# against the default (tools/camera_kernels.py, bench/RESULTS.md) before making one the default.
+CUDA_FORWARDS = ("chunks", "staged", "tiles")
+CUDA_FORWARD = os.environ.get("ATTBEV_CUDA_FORWARD", "chunks")
+if CUDA_FORWARD not in CUDA_FORWARDS:
+    raise ValueError(f"ATTBEV_CUDA_FORWARD must be one of {CUDA_FORWARDS}, got {CUDA_FORWARD!r}")
 
 
 def _channels_last(feats: Tensor) -> Tensor:
     """feats [B, N, C, fH, fW] with channels-last storage ([B, N, fH, fW, C] in memory): read in place if it is; with
-    STAGED_FORWARD a contiguous CUDA tensor by one tiled transpose (:func:`_channels_last_op`), else by torch's copy."""
+    a CUDA_FORWARD other than "chunks" a contiguous CUDA tensor by one tiled transpose (:func:`_channels_last_op`),
+    else by torch's copy."""
     if feats.permute(0, 1, 3, 4, 2).is_contiguous():
         return feats
-    if STAGED_FORWARD and feats.device.type == "cuda" and feats.is_contiguous():
+    if CUDA_FORWARD != "chunks" and feats.device.type == "cuda" and feats.is_contiguous():
         return _mode.call(_channels_last_op, feats)
     return feats.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
 
@@ -495,9 +590,24 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
     b, gz, gx, gy = plan.bev_shape
     # One z cell (BEVFusion): pool cell-major, the threads of a cell writing one coalesced row, and hand the
     # buffer out as the [B, C, X, Y] tensor it is in channels_last memory format (no transposing copy).
-    out = _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.pixel_groups, list(plan.bev_shape),
-                gx * gy if gz > 1 else 1)
+    if _tiled(plan, depth, feats):
+        dtype = torch.promote_types(depth.dtype, feats.dtype)
+        out = _mode.call(_bev_pool_tiles_op, depth.to(dtype).contiguous(), _channels_last(feats.to(dtype)),
+                         *(t.contiguous() for t in plan.tiles[:9]), plan.tiles.slots,
+                         *(t.contiguous() for t in plan.pixel_groups), list(plan.bev_shape))
+    else:
+        out = _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.pixel_groups,
+                    list(plan.bev_shape), gx * gy if gz > 1 else 1)
     return out if gz > 1 else out.view(b, gx, gy, feats.shape[2]).permute(0, 3, 1, 2)
+
+
+def _tiled(plan: BEVPoolPlan, depth: Tensor, feats: Tensor) -> bool:
+    """Whether the forward takes kernels/frustum.py's bev_pool_forward_tiles: the plan has its SegmentTiles (see
+    CUDA_FORWARD), on CUDA, half types or float32, rows of whole 4-vectors that its shared memory holds."""
+    c = feats.shape[2]
+    dtype = _warp.wp_dtype(torch.promote_types(depth.dtype, feats.dtype))
+    return (plan.tiles is not None and depth.device.type == "cuda" and dtype in K.BEV_POOL_FORWARD_TILES
+            and c % 4 == 0 and c // 4 <= K.TILE_MAX_C4)
 
 
 def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: Schedule,
@@ -540,7 +650,7 @@ def _vec4_rows(t: Tensor, channels: int) -> Tensor:
 def _staged(depth: Tensor, c: int, out_inner: int) -> bool:
     """Whether the forward takes kernels/frustum.py's bev_pool_forward_staged (switched on, CUDA, half types or float32,
     cell-major rows of whole 4-vectors, blocks of at most 1,024 threads) rather than bev_pool_forward."""
-    return (STAGED_FORWARD and depth.device.type == "cuda" and _warp.wp_dtype(depth.dtype) in K.BEV_POOL_FORWARD_STAGED
+    return (CUDA_FORWARD == "staged" and depth.device.type == "cuda" and _warp.wp_dtype(depth.dtype) in K.BEV_POOL_FORWARD_STAGED
             and c % 4 == 0 and out_inner == 1 and K.STAGED_CHUNKS * c // 4 <= 1024)
 
 
@@ -626,11 +736,11 @@ def _(grad_out, depth, feats, *_):
     return torch.empty_like(depth), torch.empty_like(feats)
 
 
-def _bev_pool_setup(ctx, inputs, output):
-    (depth, feats, _ranks_depth, _ranks_feat, *_schedule, _slots, _complete, pixel_ranks_depth, pixel_ranks_bev,
-     pixel_starts, pixel_lengths, _bev_shape, out_inner) = inputs
-    ctx.save_for_backward(depth, feats, pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths)
-    ctx.out_inner = out_inner
+def _save_pool_inputs(ctx, inputs, pixel_groups, out_inner: int) -> None:
+    """What the backward of a bev_pool forward op takes from its inputs: depth, feats (the first two) and the pixel
+    groups; out_inner of its output layout."""
+    ctx.save_for_backward(inputs[0], inputs[1], *pixel_groups)
+    ctx.out_inner, ctx.plan_inputs = out_inner, len(inputs) - 2
 
 
 def _bev_pool_backward(ctx, grad_out):
@@ -638,10 +748,51 @@ def _bev_pool_backward(ctx, grad_out):
     acc = _checks.accumulator_dtype(depth.dtype)  # the backward kernels run in float32 for half types
     grad_depth, grad_feats = _mode.call(_bev_pool_backward_op, grad_out.to(acc), depth.to(acc), feats.to(acc),
                                         *pixel_groups, ctx.out_inner)
-    return (grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)) + (None,) * 16  # none for the plan
+    return (grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)) + (None,) * ctx.plan_inputs  # none for the plan
 
 
-_mode.register_autograd(_bev_pool_op, _bev_pool_backward, _bev_pool_setup)
+# _bev_pool_op's inputs end (pixel groups, bev_shape, out_inner)
+_mode.register_autograd(
+    _bev_pool_op, _bev_pool_backward,
+    lambda ctx, inputs, output: _save_pool_inputs(ctx, inputs, inputs[-6:-2], inputs[-1]),
+)
+
+
+@_mode.custom_op("attbev::bev_pool_tiles")
+def _bev_pool_tiles_op(
+    depth: Tensor, feats: Tensor, segment_rows: Tensor, segment_depth: Tensor, segment_dest: Tensor,
+    tile_first: Tensor, tile_count: Tensor, tile_pixel: Tensor, run_slot: Tensor, run_slots: Tensor, run_dest: Tensor,
+    slots: int, pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, pixel_starts: Tensor, pixel_lengths: Tensor,
+    bev_shape: List[int],
+) -> Tensor:
+    """bev_pool's forward by the plan's :class:`SegmentTiles` (their fields, in order), cell-major: CUDA, one z cell,
+    feats channels-last storage of C % 4 == 0 channels. pixel_*: the plan's pixel groups (the backward's)."""
+    c, (fh, fw) = feats.shape[2], depth.shape[3:]
+    out = depth.new_empty(_bev_out_shape(feats, bev_shape))  # every cell is written: by its segment or its run
+    partial = depth.new_empty((slots, c), dtype=_checks.accumulator_dtype(depth.dtype))
+    rows = _vec4_rows(feats, c)  # held until the launch is queued
+    wt, threads = _warp.wp_dtype(depth.dtype), K.TILE_SEGMENTS // 4 * (c // 4)
+    _warp.launch(
+        K.BEV_POOL_FORWARD_TILES[wt], tile_first.shape[0] * threads,
+        [_flat(depth), _warp.arg(rows, 1), segment_rows, segment_depth, segment_dest, tile_first, tile_count,
+         tile_pixel, fh, fw, c // 4],
+        [_warp.arg(out.view(-1, 4), 1), _warp.arg(partial.view(-1, 4), 1)], depth, block_dim=threads,
+    )
+    _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c), [partial.view(-1), run_slot, run_slots, run_dest, c, 1],
+                 [out.view(-1)], depth)
+    return out
+
+
+@_bev_pool_tiles_op.register_fake
+def _(depth, feats, *args):
+    return depth.new_empty(_bev_out_shape(feats, args[-1]))
+
+
+# _bev_pool_tiles_op's inputs end (pixel groups, bev_shape); its output is cell-major
+_mode.register_autograd(
+    _bev_pool_tiles_op, _bev_pool_backward,
+    lambda ctx, inputs, output: _save_pool_inputs(ctx, inputs, inputs[-5:-1], 1),
+)
 
 
 def bev_pool_reference(

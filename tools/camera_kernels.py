@@ -3,8 +3,10 @@
 whichever attbev_warp is first on the path, with a checksum of the outputs so two builds can be compared
 (tools/compare_wheels.sh). The cases are the bench's camera family's own (our side only). CUDA: torch.profiler's
 kernel sums, mean of 30 calls, twice, after 3 (on CPU: the harness's wall time, to try the tool). A build with
-``camera.CUDA_FORWARD`` is timed under each of its forwards in turn, in this one process, each with its own cases
-(a plan built under it: the "tiles" forward's plan carries its segment tiles), plus that plan's build time.
+``camera.CUDA_FORWARD`` is timed under each of its forwards in turn (the measured default first), in this one
+process, each with its own cases (a plan built under it: the "tiles" forward's plan carries its segment tiles) and
+that plan's build time; one forward's figures are printed before the next runs (a kernel fault of a forward not
+yet run on a GPU then costs only its own figures).
 
     PYTHONPATH=/tmp/site python tools/camera_kernels.py [device]      (default cuda)
 """
@@ -33,16 +35,13 @@ def use(mode) -> str:
     return f" [{mode}]"
 
 
-cases = {}
 for mode in modes:
     tag = use(mode)
-    cases[mode] = {c.op: c.ours for c in bc.cases(dev)}
+    cases = {c.op: c.ours for c in bc.cases(dev)}
     print(f"checksums{tag} (float64 sums of the float32 / float16 forwards):",
-          *(float(cases[mode][n]().double().sum()) for n in names[1:3]), flush=True)
-for name in names:
-    for mode in modes:
-        tag = use(mode)
+          *(float(cases[n]().double().sum()) for n in names[1:3]), flush=True)
+    for name in names:
         for _ in range(3):
-            cases[mode][name]()
-        times = " / ".join(f"{timer(cases[mode][name], dev, 30):.1f}" for _ in range(2))
+            cases[name]()
+        times = " / ".join(f"{timer(cases[name], dev, 30):.1f}" for _ in range(2))
         print(f"{name}{tag}: {what} {times} us", flush=True)

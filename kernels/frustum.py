@@ -390,14 +390,34 @@ def bev_pool_forward(
 # warp issues one global load (its feature vectors) where bev_pool_forward issues four, two of them behind the
 # others. On an H200 this design in CUDA C ran 63.4 us against the loop's 70.6 (bench/RESULTS.md, 2026-12-20); a
 # first port to Warp tiles ran 14 us slower (its PTX put the staging loads behind branches and barriers), so it is
-# written here as the CUDA C it was measured as (not yet timed as such: ops/camera.py CUDA_FORWARD "staged"). Shared memory
-# and barriers have no CPU form: the op launches it on CUDA only, STAGED_CHUNKS chunks a block (blocks of
-# STAGED_CHUNKS * c4 threads, the launch a whole number of blocks); a chunk longer than STAGED_POINTS takes several
-# rounds of staging, as many as its block's longest.
+# written here as the CUDA C it was measured as (not yet timed as such: ops/camera.py CUDA_FORWARD "staged").
+# Shared memory and barriers have no CPU form: the op launches it on CUDA only, STAGED_CHUNKS chunks a block (blocks
+# of STAGED_CHUNKS * c4 threads, the launch a whole number of blocks); a chunk longer than STAGED_POINTS takes
+# several rounds of staging, as many as its block's longest.
 STAGED_CHUNKS = 8
 STAGED_POINTS = 64
 # the data types summed in float32 (the snippet's accumulator and partial rows)
 STAGED_TYPES = tuple(t for t, a in DATA_ACCUMULATOR_TYPES if a is wp.float32)
+
+# The staged and tile forwards' row access (after VECTOR_ACCESS, with T and V their data and 4-vector types): a
+# 4-vector of T read as a float4; a float4 sum stored to its cell's row of out (as T) or, dest < 0, to slot
+# -1 - dest of the float32 partial rows.
+SUM_ROWS_ACCESS = """
+    auto load_float4 = [&](const auto* p) {  // one 16- / 8-byte read-only load, widened to float
+        const auto v = vector_load(p);
+        return make_float4(static_cast<float>(v.c[0]), static_cast<float>(v.c[1]), static_cast<float>(v.c[2]),
+                           static_cast<float>(v.c[3]));
+    };
+    auto store_sum = [&](int dest, int g, const float4& acc) {
+        if (dest >= 0) {
+            V r;
+            r.c[0] = T(acc.x); r.c[1] = T(acc.y); r.c[2] = T(acc.z); r.c[3] = T(acc.w);
+            vector_store(out.data + dest * c4 + g, r);
+        } else {
+            vector_store(partial.data + (-1 - dest) * c4 + g, wp::vec4(acc.x, acc.y, acc.z, acc.w));
+        }
+    };
+"""
 
 _STAGED_FORWARD = """
 #if defined(__CUDA_ARCH__)
@@ -409,11 +429,7 @@ _STAGED_FORWARD = """
     const int j = blockIdx.x * (blockDim.x / c4) + lc;
     int2* mine = staged + lc * POINTS;
 @VECTOR_ACCESS@
-    auto feature = [&](int row) {  // one 16- / 8-byte read-only load of a 4-vector, widened to float
-        const V v = vector_load(feats.data + row);
-        return make_float4(static_cast<float>(v.c[0]), static_cast<float>(v.c[1]), static_cast<float>(v.c[2]),
-                           static_cast<float>(v.c[3]));
-    };
+@SUM_ROWS_ACCESS@
     auto add = [](float4& acc, int2 e, float4 f) {
         const float d = __int_as_float(e.y);
         acc.x += d * f.x; acc.y += d * f.y; acc.z += d * f.z; acc.w += d * f.w;
@@ -441,25 +457,16 @@ _STAGED_FORWARD = """
 #pragma unroll
             for (int p = 0; p < 8; ++p) e[p] = mine[i + p];
 #pragma unroll
-            for (int p = 0; p < 8; ++p) f[p] = feature(e[p].x + g);
+            for (int p = 0; p < 8; ++p) f[p] = load_float4(feats.data + (e[p].x + g));
 #pragma unroll
             for (int p = 0; p < 8; ++p) add(acc, e[p], f[p]);
         }
-        for (; i < m; ++i) add(acc, mine[i], feature(mine[i].x + g));
+        for (; i < m; ++i) add(acc, mine[i], load_float4(feats.data + (mine[i].x + g)));
     }
-    if (j < chunks) {
-        const int dest = __ldg(chunk_dest.data + j);
-        if (dest >= 0) {
-            V r;
-            r.c[0] = T(acc.x); r.c[1] = T(acc.y); r.c[2] = T(acc.z); r.c[3] = T(acc.w);
-            vector_store(out.data + dest * c4 + g, r);
-        } else {
-            vector_store(partial.data + (-1 - dest) * c4 + g, wp::vec4(acc.x, acc.y, acc.z, acc.w));
-        }
-    }
+    if (j < chunks) store_sum(__ldg(chunk_dest.data + j), g, acc);
 #endif
 """.replace("@CHUNKS@", str(STAGED_CHUNKS)).replace("@POINTS@", str(STAGED_POINTS)).replace(
-    "@VECTOR_ACCESS@", VECTOR_ACCESS)
+    "@VECTOR_ACCESS@", VECTOR_ACCESS).replace("@SUM_ROWS_ACCESS@", SUM_ROWS_ACCESS)
 
 for _t in STAGED_TYPES:
 
@@ -568,6 +575,7 @@ _TILE_FORWARD = """
     __shared__ unsigned int seg_rows[SEGMENTS];
     __shared__ int seg_depth[SEGMENTS];
 @VECTOR_ACCESS@
+@SUM_ROWS_ACCESS@
     const int tile = blockIdx.x, threads = blockDim.x;
     const int first = __ldg(tile_first.data + tile), count = __ldg(tile_count.data + tile);
     const int pixel = __ldg(tile_pixel.data + tile);
@@ -577,9 +585,7 @@ _TILE_FORWARD = """
     }
     for (int i = threadIdx.x; i < rows * c4; i += threads) {
         const int v = i / c4, g = i - v * c4;
-        const V f = vector_load(feats.data + (pixel + v * columns) * c4 + g);
-        feature[v][g] = make_float4(static_cast<float>(f.c[0]), static_cast<float>(f.c[1]),
-                                    static_cast<float>(f.c[2]), static_cast<float>(f.c[3]));
+        feature[v][g] = load_float4(feats.data + (pixel + v * columns) * c4 + g);
     }
     __syncthreads();
     float* w = &weight[0][0].x;
@@ -603,20 +609,12 @@ _TILE_FORWARD = """
     }
 #pragma unroll
     for (int k = 0; k < 4; ++k) {
-        if (4 * q + k < count) {
-            const int dest = __ldg(segment_dest.data + first + 4 * q + k);
-            if (dest >= 0) {
-                V r;
-                r.c[0] = T(acc[k].x); r.c[1] = T(acc[k].y); r.c[2] = T(acc[k].z); r.c[3] = T(acc[k].w);
-                vector_store(out.data + dest * c4 + g, r);
-            } else {
-                vector_store(partial.data + (-1 - dest) * c4 + g, wp::vec4(acc[k].x, acc[k].y, acc[k].z, acc[k].w));
-            }
-        }
+        if (4 * q + k < count) store_sum(__ldg(segment_dest.data + first + 4 * q + k), g, acc[k]);
     }
 #endif
 """.replace("@SEGMENTS@", str(TILE_SEGMENTS)).replace("@ROWS@", str(TILE_ROWS)).replace(
-    "@MAX_C4@", str(TILE_MAX_C4)).replace("@VECTOR_ACCESS@", VECTOR_ACCESS)
+    "@MAX_C4@", str(TILE_MAX_C4)).replace("@VECTOR_ACCESS@", VECTOR_ACCESS).replace(
+    "@SUM_ROWS_ACCESS@", SUM_ROWS_ACCESS)
 
 for _t in STAGED_TYPES:
 

@@ -248,7 +248,7 @@ class SegmentTiles(NamedTuple):
     * tile_first / tile_count / tile_pixel int32 [T]: a tile's segments ``[first, first + count)``, at most
       ``kernels.frustum.TILE_SEGMENTS``, all of one pixel column, whose row 0 is flat pixel ``tile_pixel``.
     * run_slot / run_slots / run_dest int32 [R]: the cells of several segments (their slots, consecutive, in
-      segment order) and the empty cells (0 slots: zeros), ascending.
+      segment order; as :func:`schedule` lays them), then the empty cells (0 slots: zeros).
     * slots: the number of slots.
 
     Segments come in (camera, column, depth bin, cell) order; a cell's slots in that order too.
@@ -271,12 +271,12 @@ class SegmentTiles(NamedTuple):
 
 def segment_tiles(ranks_depth: Tensor, ranks_bev: Tensor, depth_shape: Sequence[int], cells: int) -> SegmentTiles:
     """The :class:`SegmentTiles` of a plan's kept points (``ranks_depth`` / ``ranks_bev``, sorted by cell, stable)
-    on ``cells`` BEV cells (one z cell: a line's rows then fall in a few cells). torch ops and one Warp launch on
-    the ranks' device; four host syncs read the sizes."""
+    on ``cells`` BEV cells (one z cell: a line's rows then fall in a few cells). torch ops and three Warp launches
+    (:func:`ray_order`, :func:`schedule`) on the ranks' device; four host syncs read the sizes."""
     _, _, d, fh, fw = depth_shape
     if fh > K.TILE_ROWS:
         raise ValueError(f"segment tiles need fH <= {K.TILE_ROWS} (a row a bit), got depth_shape {list(depth_shape)}")
-    i32, dev = torch.int32, ranks_depth.device
+    dev = ranks_depth.device
     line = ray_order(ranks_depth, depth_shape)
     by_line = torch.sort(line, stable=True).indices  # the ranks are sorted by cell: now by (line, cell)
     q, cell, line = ranks_depth[by_line].long(), ranks_bev[by_line].long(), line[by_line].long()
@@ -291,26 +291,27 @@ def segment_tiles(ranks_depth: Tensor, ranks_bev: Tensor, depth_shape: Sequence[
     segment_depth = q[first] - row[first] * fw
     seg_cell, column = cell[first], line[first] // d  # column: (camera, pixel column) = camera * fW + u
     index = torch.arange(segments, device=dev)
-    new_column = torch.ones_like(head[:segments])
+    new_column = torch.ones(segments, dtype=torch.bool, device=dev)
     new_column[1:] = column[1:] != column[:-1]
     column_start = torch.cummax(torch.where(new_column, index, 0), 0).values
     tile_first = torch.nonzero(new_column | ((index - column_start) % K.TILE_SEGMENTS == 0)).squeeze(1)
     tile_count = torch.diff(tile_first, append=tile_first.new_tensor([segments]))
     tile_column = column[tile_first]
     tile_pixel = tile_column // fw * (fh * fw) + tile_column % fw
-    # destinations: a cell's only segment writes it; the segments of a cell of several write slots, in order
-    per_cell = torch.bincount(seg_cell, minlength=cells)
+    # destinations: each cell's segments (sorted by cell, stable) a run, scheduled one segment a chunk, so a cell's
+    # only segment writes it and those of a cell of several write consecutive slots; the schedule's chunks of
+    # length 0 (after the segments' chunks) name the empty cells, here runs of no slot
     by_cell = torch.sort(seg_cell, stable=True).indices
-    shared = per_cell[seg_cell[by_cell]] > 1
-    slot = torch.cumsum(shared, 0) - shared.long()
-    segment_dest = torch.empty(segments, dtype=torch.int64, device=dev)
-    segment_dest[by_cell] = torch.where(shared, -1 - slot, seg_cell[by_cell])
-    run_dest = torch.nonzero(per_cell != 1).squeeze(1)
-    several = per_cell * (per_cell > 1)
-    run_slot = (torch.cumsum(several, 0) - several)[run_dest]
-    tensors = (segment_rows, segment_depth, segment_dest, tile_first, tile_count, tile_pixel, run_slot,
-               per_cell[run_dest], run_dest)
-    return SegmentTiles(*(t.to(i32) for t in tensors), int(shared.sum()))
+    run_cells, per_run = torch.unique_consecutive(seg_cell[by_cell], return_counts=True)
+    pool = schedule(torch.cumsum(per_run, 0) - per_run, per_run, run_cells, 1, cells)
+    segment_dest = torch.empty(segments, dtype=torch.int32, device=dev)
+    segment_dest[by_cell] = pool.chunk_dest[:segments]  # chunk j: the j-th segment in cell order
+    empty = pool.chunk_dest[segments:]
+    no_slots = torch.zeros_like(empty)
+    runs = (torch.cat([pool.run_slot, no_slots]), torch.cat([pool.run_slots, no_slots]),
+            torch.cat([pool.run_dest, empty]))
+    tensors = (segment_rows, segment_depth, segment_dest, tile_first, tile_count, tile_pixel, *runs)
+    return SegmentTiles(*(t.to(torch.int32) for t in tensors), pool.slots)
 
 
 class BEVPoolPlan(NamedTuple):

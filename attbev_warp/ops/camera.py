@@ -592,8 +592,7 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
     # One z cell (BEVFusion): pool cell-major, the threads of a cell writing one coalesced row, and hand the
     # buffer out as the [B, C, X, Y] tensor it is in channels_last memory format (no transposing copy).
     if _tiled(plan, depth, feats):
-        dtype = torch.promote_types(depth.dtype, feats.dtype)
-        out = _mode.call(_bev_pool_tiles_op, depth.to(dtype).contiguous(), _channels_last(feats.to(dtype)),
+        out = _mode.call(_bev_pool_tiles_op, *_forward_inputs(depth, feats),
                          *(t.contiguous() for t in plan.tiles[:9]), plan.tiles.slots,
                          *(t.contiguous() for t in plan.pixel_groups), list(plan.bev_shape))
     else:
@@ -615,15 +614,21 @@ def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor,
           pixel_groups: Sequence[Tensor], bev_shape: List[int], out_inner: int) -> Tensor:
     """The bev_pool op in depth/feats' promoted dtype (half types read as they are, summed in float32); checks done by
     the callers."""
-    dtype = torch.promote_types(depth.dtype, feats.dtype)
     # The op takes each tensor as its own argument: lists of tensors cost autograd a pytree walk per call.
     # The kernels index their 1-D arrays as contiguous (kernels/common.py load_item): no-ops for plans' tensors.
     return _mode.call(
         _bev_pool_op,
-        depth.to(dtype).contiguous(), _channels_last(feats.to(dtype)), ranks_depth.contiguous(),
-        ranks_feat.contiguous(), *(t.contiguous() for t in pool[:6]), pool.slots, pool.complete,
+        *_forward_inputs(depth, feats), ranks_depth.contiguous(), ranks_feat.contiguous(),
+        *(t.contiguous() for t in pool[:6]), pool.slots, pool.complete,
         *(t.contiguous() for t in pixel_groups), bev_shape, out_inner,
     )
+
+
+def _forward_inputs(depth: Tensor, feats: Tensor) -> tuple[Tensor, Tensor]:
+    """depth and feats in the dtype they promote to, as the forward ops read them: depth contiguous, feats with
+    channels-last storage."""
+    dtype = torch.promote_types(depth.dtype, feats.dtype)
+    return depth.to(dtype).contiguous(), _channels_last(feats.to(dtype))
 
 
 def _bev_out_shape(feats: Tensor, bev_shape: List[int]) -> tuple[int, int, int, int]:

@@ -8,7 +8,9 @@ process, each with its own cases (a plan built under it: the "tiles" forward's p
 that plan's build time; one forward's figures are printed before the next runs (a kernel fault of a forward not
 yet run on a GPU then costs only its own figures).
 
-    PYTHONPATH=/tmp/site python tools/camera_kernels.py [device]      (default cuda)
+    PYTHONPATH=/tmp/site python tools/camera_kernels.py [device] [forwards]   (default cuda, all forwards)
+
+forwards: a comma-separated subset of ``camera.CUDA_FORWARDS`` (e.g. ``tiles``: a build that differs only there).
 """
 import sys
 
@@ -24,6 +26,10 @@ names = ["bev_pool fwd", "bev_pool fwd channels-last feats (vs v2-style)", "bev_
          "bev_pool fwd+bwd", "bev_pool_plan"]
 print(attbev_warp.__file__, torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu")
 modes = getattr(camera, "CUDA_FORWARDS", [None])
+if len(sys.argv) > 2:
+    if set(sys.argv[2].split(",")) - set(modes):
+        sys.exit(f"forwards must be a comma-separated subset of {modes}, got {sys.argv[2]!r}")
+    modes = [m for m in modes if m in sys.argv[2].split(",")]
 timer, what = (time_kernels, "kernels") if dev.type == "cuda" else (time_wall, "wall")
 
 

@@ -5,8 +5,8 @@ whichever attbev_warp is first on the path, with a checksum of the outputs so tw
 kernel sums, mean of 30 calls, twice, after 3 (on CPU: the harness's wall time, to try the tool). A build with
 ``camera.CUDA_FORWARD`` is timed under each of its forwards in turn (the measured default first), in this one
 process, each with its own cases (a plan built under it: the "tiles" forward's plan carries its segment tiles) and
-that plan's build time; one forward's figures are printed before the next runs (a kernel fault of a forward not
-yet run on a GPU then costs only its own figures).
+that plan's build time (on CUDA also its wall time, median of 30: the plan's target); one forward's figures are
+printed before the next runs (a kernel fault of a forward not yet run on a GPU then costs only its own figures).
 
     PYTHONPATH=/tmp/site python tools/camera_kernels.py [device] [forwards]   (default cuda, all forwards)
 
@@ -51,3 +51,5 @@ for mode in modes:
             cases[name]()
         times = " / ".join(f"{timer(cases[name], dev, 30):.1f}" for _ in range(2))
         print(f"{name}{tag}: {what} {times} us", flush=True)
+    if dev.type == "cuda":  # the plan's target is wall time (its host syncs and torch ops count)
+        print(f"bev_pool_plan{tag}: wall {time_wall(cases['bev_pool_plan'], dev, 30):.1f} us", flush=True)

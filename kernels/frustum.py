@@ -299,6 +299,141 @@ def lay_chunks(
         run_dest[m] = dests[r]
 
 
+# The segment tiles of a plan (ops/camera.py segment_tiles; the tile forward below): a segment is the kept points
+# of one frustum line (camera, pixel column, depth bin) in one cell, at most fH <= 32 of them, one per row.
+
+
+@wp.kernel
+def mark_segments(
+    by_line: wp.array[wp.int32],
+    lines: wp.array[wp.int32],
+    ranks_bev: wp.array[wp.int32],
+    # outputs
+    heads: wp.array[wp.int32],
+):
+    """1 where the j-th point in (line, cell) order (point by_line[j]) starts a segment."""
+    j = wp.tid()
+    h = 0
+    if j == 0:
+        h = 1
+    else:
+        p = by_line[j]
+        o = by_line[j - 1]
+        if lines[p] != lines[o] or ranks_bev[p] != ranks_bev[o]:
+            h = 1
+    heads[j] = h
+
+
+@wp.kernel
+def lay_segments(
+    by_line: wp.array[wp.int32],
+    lines: wp.array[wp.int32],
+    ranks_depth: wp.array[wp.int32],
+    ranks_bev: wp.array[wp.int32],
+    heads: wp.array[wp.int32],
+    segment_id: wp.array[wp.int32],
+    depth_bins: int,
+    rows: int,
+    columns: int,
+    # outputs
+    segment_rows: wp.array[wp.int32],
+    segment_depth: wp.array[wp.int32],
+    segment_cell: wp.array[wp.int32],
+    segment_column: wp.array[wp.int32],
+):
+    """Per segment (written by the thread of its first point, segment_id the inclusive scan of heads): its rows as
+    bits (row 31 the sign bit), the flat depth index of its line's row 0, its cell and its column (camera * fW + u)."""
+    j = wp.tid()
+    if heads[j] == 0:
+        return
+    bits = wp.uint32(0)
+    k = j
+    while k < heads.shape[0] and (k == j or heads[k] == 0):  # a segment's points, at most fH of them
+        bits = bits | (wp.uint32(1) << wp.uint32(ranks_depth[by_line[k]] / columns % rows))
+        k += 1
+    p = by_line[j]
+    q = ranks_depth[p]
+    s = segment_id[j] - 1
+    segment_rows[s] = wp.int32(bits)
+    segment_depth[s] = q - q / columns % rows * columns
+    segment_cell[s] = ranks_bev[p]
+    segment_column[s] = lines[p] / depth_bins
+
+
+@wp.kernel
+def group_bounds(
+    order: wp.array[wp.int32],
+    keys: wp.array[wp.int32],
+    # outputs
+    first: wp.array[wp.int32],
+    end: wp.array[wp.int32],
+):
+    """[first, end) of each key's run in the sorted sequence keys[order[i]] (first and end zero-filled before: an
+    absent key keeps an empty run). Each bound is written by its own thread."""
+    i = wp.tid()
+    key = keys[order[i]]
+    if i == 0 or keys[order[i - 1]] != key:
+        first[key] = i
+    if i == order.shape[0] - 1 or keys[order[i + 1]] != key:
+        end[key] = i + 1
+
+
+@wp.kernel
+def lay_tiles(
+    column_first: wp.array[wp.int32],
+    column_end: wp.array[wp.int32],
+    tile_end: wp.array[wp.int32],
+    per_tile: int,
+    rows: int,
+    columns: int,
+    # outputs
+    tile_first: wp.array[wp.int32],
+    tile_count: wp.array[wp.int32],
+    tile_pixel: wp.array[wp.int32],
+):
+    """A column's segments [first, end) in tiles of at most per_tile, after the tiles of the columns before it
+    (tile_end: the inclusive scan of the columns' tile counts); tile_pixel the column's row-0 pixel."""
+    col = wp.tid()
+    n = column_end[col] - column_first[col]
+    t = chunks_of(n, per_tile)
+    o = tile_end[col] - t
+    for i in range(t):
+        tile_first[o + i] = column_first[col] + i * per_tile
+        tile_count[o + i] = wp.min(n - i * per_tile, per_tile)
+        tile_pixel[o + i] = col / columns * rows * columns + col % columns
+
+
+@wp.kernel
+def lay_cells(
+    cell_first: wp.array[wp.int32],
+    cell_end: wp.array[wp.int32],
+    slot_end: wp.array[wp.int32],
+    run_end: wp.array[wp.int32],
+    by_cell: wp.array[wp.int32],
+    # outputs
+    segment_dest: wp.array[wp.int32],
+    run_slot: wp.array[wp.int32],
+    run_slots: wp.array[wp.int32],
+    run_dest: wp.array[wp.int32],
+):
+    """Per cell, its segments by_cell[first:end] (in segment order): a cell's only segment writes it; a cell of
+    several, or none, is a run (run_end: the inclusive scan of those flags) whose segments write its consecutive
+    slots (slot_end: the inclusive scan of the runs' slot counts), none for an empty cell (its run writes zeros)."""
+    c = wp.tid()
+    first = cell_first[c]
+    n = cell_end[c] - first
+    if n == 1:
+        segment_dest[by_cell[first]] = c
+        return
+    slot = slot_end[c] - n
+    r = run_end[c] - 1
+    run_slot[r] = slot
+    run_slots[r] = n
+    run_dest[r] = c
+    for i in range(n):
+        segment_dest[by_cell[first + i]] = -1 - (slot + i)
+
+
 @wp.func
 def split_offset(index: int, inner: int, channels: int) -> int:
     """Flat offset of channel 0 of item index in a [outer, channels, inner] layout."""

@@ -248,7 +248,7 @@ class SegmentTiles(NamedTuple):
     * tile_first / tile_count / tile_pixel int32 [T]: a tile's segments ``[first, first + count)``, at most
       ``kernels.frustum.TILE_SEGMENTS``, all of one pixel column, whose row 0 is flat pixel ``tile_pixel``.
     * run_slot / run_slots / run_dest int32 [R]: the cells of several segments (their slots, consecutive, in
-      segment order; as :func:`schedule` lays them), then the empty cells (0 slots: zeros).
+      segment order) and the empty cells (0 slots: zeros), in cell order.
     * slots: the number of slots.
 
     Segments come in (camera, column, depth bin, cell) order; a cell's slots in that order too.
@@ -271,47 +271,43 @@ class SegmentTiles(NamedTuple):
 
 def segment_tiles(ranks_depth: Tensor, ranks_bev: Tensor, depth_shape: Sequence[int], cells: int) -> SegmentTiles:
     """The :class:`SegmentTiles` of a plan's kept points (``ranks_depth`` / ``ranks_bev``, sorted by cell, stable)
-    on ``cells`` BEV cells (one z cell: a line's rows then fall in a few cells). torch ops and three Warp launches
-    (:func:`ray_order`, :func:`schedule`) on the ranks' device; four host syncs read the sizes."""
-    _, _, d, fh, fw = depth_shape
+    on ``cells`` BEV cells (one z cell: a line's rows then fall in a few cells). Warp kernels, two stable sorts and
+    a few scans on the ranks' device; two host syncs read the sizes."""
+    b, n, d, fh, fw = depth_shape
     if fh > K.TILE_ROWS:
         raise ValueError(f"segment tiles need fH <= {K.TILE_ROWS} (a row a bit), got depth_shape {list(depth_shape)}")
-    dev = ranks_depth.device
-    line = ray_order(ranks_depth, depth_shape)
-    by_line = torch.sort(line, stable=True).indices  # the ranks are sorted by cell: now by (line, cell)
-    q, cell, line = ranks_depth[by_line].long(), ranks_bev[by_line].long(), line[by_line].long()
-    head = torch.ones_like(q, dtype=torch.bool)
-    head[1:] = (line[1:] != line[:-1]) | (cell[1:] != cell[:-1])
-    first = torch.nonzero(head).squeeze(1)
-    segments = first.shape[0]
-    row = q // fw % fh
-    # a segment's rows are distinct, so the sum of their bits is their OR; bit 31 taken to int32's sign bit
-    bits = torch.zeros(segments, dtype=torch.int64, device=dev).index_add_(0, torch.cumsum(head, 0) - 1, 1 << row)
-    segment_rows = torch.where(bits >= 2**31, bits - 2**32, bits)
-    segment_depth = q[first] - row[first] * fw
-    seg_cell, column = cell[first], line[first] // d  # column: (camera, pixel column) = camera * fW + u
-    index = torch.arange(segments, device=dev)
-    new_column = torch.ones(segments, dtype=torch.bool, device=dev)
-    new_column[1:] = column[1:] != column[:-1]
-    column_start = torch.cummax(torch.where(new_column, index, 0), 0).values
-    tile_first = torch.nonzero(new_column | ((index - column_start) % K.TILE_SEGMENTS == 0)).squeeze(1)
-    tile_count = torch.diff(tile_first, append=tile_first.new_tensor([segments]))
-    tile_column = column[tile_first]
-    tile_pixel = tile_column // fw * (fh * fw) + tile_column % fw
-    # destinations: each cell's segments (sorted by cell, stable) a run, scheduled one segment a chunk, so a cell's
-    # only segment writes it and those of a cell of several write consecutive slots; the schedule's chunks of
-    # length 0 (after the segments' chunks) name the empty cells, here runs of no slot
-    by_cell = torch.sort(seg_cell, stable=True).indices
-    run_cells, per_run = torch.unique_consecutive(seg_cell[by_cell], return_counts=True)
-    pool = schedule(torch.cumsum(per_run, 0) - per_run, per_run, run_cells, 1, cells)
-    segment_dest = torch.empty(segments, dtype=torch.int32, device=dev)
-    segment_dest[by_cell] = pool.chunk_dest[:segments]  # chunk j: the j-th segment in cell order
-    empty = pool.chunk_dest[segments:]
-    no_slots = torch.zeros_like(empty)
-    runs = (torch.cat([pool.run_slot, no_slots]), torch.cat([pool.run_slots, no_slots]),
-            torch.cat([pool.run_dest, empty]))
-    tensors = (segment_rows, segment_depth, segment_dest, tile_first, tile_count, tile_pixel, *runs)
-    return SegmentTiles(*(t.to(torch.int32) for t in tensors), pool.slots)
+    i32 = dict(dtype=torch.int32, device=ranks_depth.device)
+    ranks_depth, ranks_bev = ranks_depth.to(torch.int32).contiguous(), ranks_bev.to(torch.int32).contiguous()
+    points, columns = ranks_depth.shape[0], b * n * fw
+    lines = ray_order(ranks_depth, depth_shape)
+    by_line = torch.sort(lines, stable=True).indices.to(torch.int32)  # the ranks are sorted by cell: (line, cell)
+    heads, segment_id = torch.empty(points, **i32), torch.empty(points, **i32)
+    _warp.launch(K.mark_segments, points, [by_line, lines, ranks_bev], [heads], ranks_depth)
+    _warp.scan(heads, segment_id, inclusive=True)
+    segments = int(segment_id[-1]) if points else 0  # host sync 1
+    segment_rows, segment_depth, segment_cell, segment_column = (torch.empty(segments, **i32) for _ in range(4))
+    _warp.launch(K.lay_segments, points, [by_line, lines, ranks_depth, ranks_bev, heads, segment_id, d, fh, fw],
+                 [segment_rows, segment_depth, segment_cell, segment_column], ranks_depth)
+    # segments come by column: each column's run [first, end) in tiles; each cell's segments (sorted by cell, stable)
+    column_first, column_end = torch.zeros(columns, **i32), torch.zeros(columns, **i32)
+    _warp.launch(K.group_bounds, segments, [torch.arange(segments, **i32), segment_column], [column_first, column_end],
+                 ranks_depth)
+    tile_end = torch.cumsum(-(-(column_end - column_first) // K.TILE_SEGMENTS), 0, dtype=torch.int32)
+    by_cell = torch.sort(segment_cell, stable=True).indices.to(torch.int32)
+    cell_first, cell_end = torch.zeros(cells, **i32), torch.zeros(cells, **i32)
+    _warp.launch(K.group_bounds, segments, [by_cell, segment_cell], [cell_first, cell_end], ranks_depth)
+    per_cell = cell_end - cell_first  # 1: the segment writes its cell; else a run of that many slots (0: zeros)
+    slot_end = torch.cumsum(torch.where(per_cell > 1, per_cell, 0), 0, dtype=torch.int32)
+    run_end = torch.cumsum(per_cell != 1, 0, dtype=torch.int32)
+    tiles, slots, runs = torch.stack([tile_end[-1], slot_end[-1], run_end[-1]]).tolist()  # host sync 2
+    tile_first, tile_count, tile_pixel = (torch.empty(tiles, **i32) for _ in range(3))
+    _warp.launch(K.lay_tiles, columns, [column_first, column_end, tile_end, K.TILE_SEGMENTS, fh, fw],
+                 [tile_first, tile_count, tile_pixel], ranks_depth)
+    segment_dest, run_slot, run_slots, run_dest = torch.empty(segments, **i32), *(torch.empty(runs, **i32) for _ in range(3))
+    _warp.launch(K.lay_cells, cells, [cell_first, cell_end, slot_end, run_end, by_cell],
+                 [segment_dest, run_slot, run_slots, run_dest], ranks_depth)
+    return SegmentTiles(segment_rows, segment_depth, segment_dest, tile_first, tile_count, tile_pixel, run_slot,
+                        run_slots, run_dest, slots)
 
 
 class BEVPoolPlan(NamedTuple):

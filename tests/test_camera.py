@@ -221,6 +221,18 @@ def test_segment_tiles_sum_to_the_reference(rig):
                                camera.bev_pool_reference(depth, feats, geometry, **bounds))
 
 
+def test_segment_tiles_of_no_kept_point_zero_every_cell():
+    """All frustum points outside the grid: no segment, no tile, every cell a run of no slot (zeros)."""
+    geometry = camera.frustum_geometry_reference(*random_rig(1, 2), **SMALL) + 1e4
+    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    b, _, gx, gy = plan.bev_shape
+    tiles = camera.segment_tiles(plan.ranks_depth, plan.ranks_bev, plan.depth_shape, b * gx * gy)
+    assert [t.shape[0] for t in tiles[:6]] == [0] * 6 and tiles.slots == 0
+    assert torch.equal(tiles.run_dest, torch.arange(b * gx * gy, dtype=torch.int32)) and not tiles.run_slots.any()
+    depth, feats = pool_inputs(geometry, c=4)
+    assert not tiles_emulated(depth, feats, tiles, plan.bev_shape).any()
+
+
 def test_segment_tiles_need_rows_of_one_bit_each():
     geometry = camera.frustum_geometry_reference(*random_rig(1, 1), image_size=(128, 352), feature_size=(33, 22),
                                                  dbound=(1.0, 30.0, 2.0))

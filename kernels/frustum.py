@@ -346,13 +346,13 @@ def lay_segments(
     j = wp.tid()
     if heads[j] == 0:
         return
-    bits = wp.uint32(0)
-    k = j
-    while k < heads.shape[0] and (k == j or heads[k] == 0):  # a segment's points, at most fH of them
-        bits = bits | (wp.uint32(1) << wp.uint32(ranks_depth[by_line[k]] / columns % rows))
-        k += 1
     p = by_line[j]
     q = ranks_depth[p]
+    bits = wp.uint32(1) << wp.uint32(q / columns % rows)
+    for k in range(j + 1, wp.min(j + rows, heads.shape[0])):  # the segment's other points: at most fH - 1
+        if heads[k] == 1:
+            break
+        bits = bits | (wp.uint32(1) << wp.uint32(ranks_depth[by_line[k]] / columns % rows))
     s = segment_id[j] - 1
     segment_rows[s] = wp.int32(bits)
     segment_depth[s] = q - q / columns % rows * columns

@@ -303,7 +303,8 @@ def segment_tiles(ranks_depth: Tensor, ranks_bev: Tensor, depth_shape: Sequence[
     tile_first, tile_count, tile_pixel = (torch.empty(tiles, **i32) for _ in range(3))
     _warp.launch(K.lay_tiles, columns, [column_first, column_end, tile_end, K.TILE_SEGMENTS, fh, fw],
                  [tile_first, tile_count, tile_pixel], ranks_depth)
-    segment_dest, run_slot, run_slots, run_dest = torch.empty(segments, **i32), *(torch.empty(runs, **i32) for _ in range(3))
+    segment_dest = torch.empty(segments, **i32)
+    run_slot, run_slots, run_dest = (torch.empty(runs, **i32) for _ in range(3))
     _warp.launch(K.lay_cells, cells, [cell_first, cell_end, slot_end, run_end, by_cell],
                  [segment_dest, run_slot, run_slots, run_dest], ranks_depth)
     return SegmentTiles(segment_rows, segment_depth, segment_dest, tile_first, tile_count, tile_pixel, run_slot,

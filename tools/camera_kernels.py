@@ -27,9 +27,10 @@ names = ["bev_pool fwd", "bev_pool fwd channels-last feats (vs v2-style)", "bev_
 print(attbev_warp.__file__, torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu")
 modes = getattr(camera, "CUDA_FORWARDS", [None])
 if len(sys.argv) > 2:
-    if set(sys.argv[2].split(",")) - set(modes):
+    wanted = sys.argv[2].split(",")
+    if set(wanted) - set(modes):
         sys.exit(f"forwards must be a comma-separated subset of {modes}, got {sys.argv[2]!r}")
-    modes = [m for m in modes if m in sys.argv[2].split(",")]
+    modes = [m for m in modes if m in wanted]
 timer, what = (time_kernels, "kernels") if dev.type == "cuda" else (time_wall, "wall")
 
 

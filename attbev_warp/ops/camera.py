@@ -653,8 +653,9 @@ def _vec4_rows(t: Tensor, channels: int) -> Tensor:
 def _staged(depth: Tensor, c: int, out_inner: int) -> bool:
     """Whether the forward takes kernels/frustum.py's bev_pool_forward_staged (switched on, CUDA, half types or float32,
     cell-major rows of whole 4-vectors, blocks of at most 1,024 threads) rather than bev_pool_forward."""
-    return (CUDA_FORWARD == "staged" and depth.device.type == "cuda" and _warp.wp_dtype(depth.dtype) in K.BEV_POOL_FORWARD_STAGED
-            and c % 4 == 0 and out_inner == 1 and K.STAGED_CHUNKS * c // 4 <= 1024)
+    return (CUDA_FORWARD == "staged" and depth.device.type == "cuda"
+            and _warp.wp_dtype(depth.dtype) in K.BEV_POOL_FORWARD_STAGED and c % 4 == 0 and out_inner == 1
+            and K.STAGED_CHUNKS * c // 4 <= 1024)
 
 
 @_mode.custom_op("attbev::bev_pool")
@@ -781,8 +782,8 @@ def _bev_pool_tiles_op(
          tile_pixel, fh, fw, c // 4],
         [_warp.arg(out.view(-1, 4), 1), _warp.arg(partial.view(-1, 4), 1)], depth, block_dim=threads,
     )
-    _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c), [partial.view(-1), run_slot, run_slots, run_dest, c, 1],
-                 [out.view(-1)], depth)
+    _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
+                 [partial.view(-1), run_slot, run_slots, run_dest, c, 1], [out.view(-1)], depth)
     return out
 
 

@@ -348,14 +348,15 @@ def lay_segments(
         return
     p = by_line[j]
     q = ranks_depth[p]
-    bits = wp.uint32(1) << wp.uint32(q / columns % rows)
+    row = q / columns % rows
+    bits = wp.uint32(1) << wp.uint32(row)
     for k in range(j + 1, wp.min(j + rows, heads.shape[0])):  # the segment's other points: at most fH - 1
         if heads[k] == 1:
             break
         bits = bits | (wp.uint32(1) << wp.uint32(ranks_depth[by_line[k]] / columns % rows))
     s = segment_id[j] - 1
     segment_rows[s] = wp.int32(bits)
-    segment_depth[s] = q - q / columns % rows * columns
+    segment_depth[s] = q - row * columns
     segment_cell[s] = ranks_bev[p]
     segment_column[s] = lines[p] / depth_bins
 

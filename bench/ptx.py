@@ -54,8 +54,9 @@ def _compile(module: str, kernel: str, arch: int, tmp: str, use_ptx: bool) -> Pa
 
 
 def _entry(kernel: str) -> str:
-    """The pattern of the CUDA entry names of ``kernel``'s overloads: Warp appends a hex hash per overload (so
-    ``bev_pool_forward`` does not match ``bev_pool_forward_staged``'s entries)."""
+    """The pattern of the CUDA entry names of ``kernel``'s overloads: Warp appends a hex hash per overload (so a
+    kernel's name does not match the entries of another whose name it begins, as ``sum_chunk`` would not match
+    ``sum_chunk_partials``)."""
     return re.escape(kernel) + r"_[0-9a-f]+_cuda_kernel_forward"
 
 

@@ -7,7 +7,6 @@ import torch
 from conftest import requires_cuda
 
 from attbev_warp.data import infos, sample
-from attbev_warp.kernels import frustum as K
 from attbev_warp.ops import camera
 from attbev_warp.testing import real_frame_points, real_rig
 
@@ -150,147 +149,11 @@ def test_bev_pool_z_layout_and_channels_last(device, c):
 
 
 @requires_cuda
-@pytest.mark.parametrize("dtype, chunk, c", [
-    (torch.float32, 2, 80), (torch.float32, camera.DEFAULT_CHUNK, 80), (torch.float32, 1000, 80),
-    (torch.float16, 1000, 80), (torch.bfloat16, 2, 80), (torch.float32, 1000, 12), (torch.float32, 1000, 132),
-])
-def test_bev_pool_staged_forward_on_cuda(dtype, chunk, c, monkeypatch):
-    """On CUDA, cell-major rows of whole 4-vectors take the staged forward (kernels/frustum.py): chunks of 2 points
-    (slots), of at most 64 (one staging round) and up to 162 (three rounds, the block's longest chunk setting the
-    count); 3, 20 and 33 4-vectors a row (a chunk's threads within one warp, across two). Against the float64
-    reference, and against bev_pool_forward's sums (another order: close, not equal)."""
-    monkeypatch.setattr(camera, "CUDA_FORWARD", "staged")
-    dev = torch.device("cuda")
-    geometry = camera.frustum_geometry_reference(*random_rig(2, 3), **SMALL).to(dev)
-    plan = camera.bev_pool_plan(geometry, **BOUNDS, chunk=chunk)
-    assert int(plan.pool.chunk_length.max()) == min(chunk, 162)
-    depth, feats = (t.to(dtype) for t in pool_inputs(geometry, c=c, device=dev))
-    assert camera._staged(depth, c, 1)
-    got = camera.bev_pool(depth, feats, plan)
-    want = camera.bev_pool_reference(depth.double(), feats.double(), geometry, **BOUNDS)
-    tol = {torch.float32: dict(rtol=1e-5, atol=1e-5), torch.float16: dict(rtol=2e-3, atol=1e-3),
-           torch.bfloat16: dict(rtol=1e-2, atol=1e-2)}
-    torch.testing.assert_close(got.double(), want, **tol[dtype])
-    monkeypatch.setattr(camera, "_staged", lambda *args: False)
-    torch.testing.assert_close(got, camera.bev_pool(depth, feats, plan))
-
-
-def tiles_emulated(depth, feats, tiles, bev_shape):
-    """kernels/frustum.py bev_pool_forward_tiles and the partial sums in torch, in depth's dtype: per tile its
-    weights [segments, fH] (a segment's depth in its rows, 0 elsewhere) times its column's feature rows [fH, C];
-    each segment to its cell or slot, then each run's slots summed into its cell. Every cell must be written."""
-    b, n, d, fh, fw = depth.shape
-    _, _, gx, gy = bev_shape
-    rows, flat, v = feats.permute(0, 1, 3, 4, 2).reshape(-1, feats.shape[2]), depth.reshape(-1), torch.arange(fh)
-    out = torch.full((b * gx * gy, feats.shape[2]), math.nan, dtype=depth.dtype)
-    partial = torch.full((tiles.slots, feats.shape[2]), math.nan, dtype=depth.dtype)
-    for first, count, pixel in zip(*(t.tolist() for t in tiles[3:6])):
-        assert 0 < count <= K.TILE_SEGMENTS
-        segs = slice(first, first + count)
-        mine = ((tiles.segment_rows[segs, None] >> v) & 1).bool()
-        weights = torch.where(mine, flat[(tiles.segment_depth[segs, None] + v * fw).long()], 0)
-        sums, dest = weights @ rows[(pixel + v * fw).long()], tiles.segment_dest[segs].long()
-        out[dest[dest >= 0]] = sums[dest >= 0]
-        partial[-1 - dest[dest < 0]] = sums[dest < 0]
-    for slot, slots, cell in zip(*(t.tolist() for t in tiles[6:9])):
-        out[cell] = partial[slot:slot + slots].sum(0)
-    assert not out.isnan().any()
-    return out.view(b, gx, gy, -1).permute(0, 3, 1, 2)
-
-
-@pytest.mark.parametrize("rig", ["random", "real"])
-def test_segment_tiles_sum_to_the_reference(rig):
-    """The plan's segment tiles (what the CUDA tile forward walks), summed as that kernel does (in torch, float64),
-    give the reference's BEV: random rigs (B = 2, rotated and augmented cameras, points outside the grid) and the
-    real rig, whose columns need several tiles (bench/RESULTS.md's counts)."""
-    if rig == "random":
-        geometry, bounds, c = camera.frustum_geometry_reference(*random_rig(2, 3), **SMALL), BOUNDS, 4
-    else:
-        r = real_rig()
-        geometry, bounds, c = camera.frustum_geometry(r["cam2lidar"], r["camera_intrinsics"], r["img_aug"],
-                                                      r["lidar_aug"]).double(), {}, 8
-    plan = camera.bev_pool_plan(geometry, **bounds)
-    b, _, gx, gy = plan.bev_shape
-    tiles = camera.segment_tiles(plan.ranks_depth, plan.ranks_bev, plan.depth_shape, b * gx * gy)
-    assert tiles.slots > 0 and (tiles.segment_dest >= 0).any() and (tiles.run_slots == 0).any()
-    assert int(tiles.tile_count.sum()) == tiles.segment_rows.shape[0]
-    if rig == "real":
-        assert (tiles.segment_rows.shape[0], tiles.tile_first.shape[0], tiles.slots) == (121192, 2134, 55649)
-    depth, feats = pool_inputs(geometry, c=c)
-    torch.testing.assert_close(tiles_emulated(depth, feats, tiles, plan.bev_shape),
-                               camera.bev_pool_reference(depth, feats, geometry, **bounds))
-
-
-def test_segment_tiles_of_no_kept_point_zero_every_cell():
-    """All frustum points outside the grid: no segment, no tile, every cell a run of no slot (zeros)."""
-    geometry = camera.frustum_geometry_reference(*random_rig(1, 2), **SMALL) + 1e4
-    plan = camera.bev_pool_plan(geometry, **BOUNDS)
-    b, _, gx, gy = plan.bev_shape
-    tiles = camera.segment_tiles(plan.ranks_depth, plan.ranks_bev, plan.depth_shape, b * gx * gy)
-    assert [t.shape[0] for t in tiles[:6]] == [0] * 6 and tiles.slots == 0
-    assert torch.equal(tiles.run_dest, torch.arange(b * gx * gy, dtype=torch.int32)) and not tiles.run_slots.any()
-    depth, feats = pool_inputs(geometry, c=4)
-    assert not tiles_emulated(depth, feats, tiles, plan.bev_shape).any()
-
-
-def test_segment_tiles_need_rows_of_one_bit_each():
-    geometry = camera.frustum_geometry_reference(*random_rig(1, 1), image_size=(128, 352), feature_size=(33, 22),
-                                                 dbound=(1.0, 30.0, 2.0))
-    plan = camera.bev_pool_plan(geometry, **BOUNDS)
-    with pytest.raises(ValueError, match="fH <= 32"):
-        camera.segment_tiles(plan.ranks_depth, plan.ranks_bev, plan.depth_shape, 40 * 40)
-
-
-@requires_cuda
-@pytest.mark.parametrize("dtype, c, rig", [
-    (torch.float32, 80, "real"), (torch.float16, 80, "real"), (torch.bfloat16, 8, "random"),
-    (torch.float32, 4, "random"), (torch.float32, 128, "random"),
-])
-def test_bev_pool_tiles_forward_on_cuda(dtype, c, rig, monkeypatch):
-    """With CUDA_FORWARD "tiles" a CUDA plan carries its segment tiles (also one moved from the CPU) and the forward
-    takes them: against the float64 reference, the tiles' emulation and the chunk forward (another order: close,
-    not equal); the gradients are the chunk forward's (the same backward). 4 to 32 4-vectors a row (blocks of 16 to
-    512 threads), the real rig's columns of several tiles, B = 2."""
-    monkeypatch.setattr(camera, "CUDA_FORWARD", "tiles")
-    dev = torch.device("cuda")
-    if rig == "random":
-        geometry, bounds = camera.frustum_geometry_reference(*random_rig(2, 3), **SMALL), BOUNDS
-    else:
-        r = real_rig()
-        geometry, bounds = camera.frustum_geometry(*(r[k] for k in ("cam2lidar", "camera_intrinsics", "img_aug",
-                                                                     "lidar_aug"))).double(), {}
-    plan = camera.bev_pool_plan(geometry.to(dev), **bounds)
-    assert plan.tiles is not None and camera.bev_pool_plan(geometry, **bounds).to(dev).tiles is not None
-    depth, feats = (t.to(dtype).requires_grad_(True) for t in pool_inputs(geometry, c=c, device=dev))
-    assert camera._tiled(plan, depth, feats)
-    got = camera.bev_pool(depth, feats, plan)
-    want = camera.bev_pool_reference(depth.double(), feats.double(), geometry.to(dev), **bounds)
-    tol = {torch.float32: dict(rtol=1e-5, atol=1e-5), torch.float16: dict(rtol=2e-3, atol=1e-3),
-           torch.bfloat16: dict(rtol=1e-2, atol=1e-2)}
-    torch.testing.assert_close(got.double(), want, **tol[dtype])
-    emulated = tiles_emulated(depth.detach().double().cpu(), feats.detach().double().cpu(), plan.tiles.to("cpu"),
-                              plan.bev_shape)
-    torch.testing.assert_close(got.double().cpu(), emulated, **tol[dtype])
-    grad = torch.randn_like(got)
-    grads = torch.autograd.grad(got, (depth, feats), grad)
-    chunks = plan._replace(tiles=None)
-    chunked = camera.bev_pool(depth, feats, chunks)
-    torch.testing.assert_close(got, chunked, **tol[dtype])
-    for g, w in zip(grads, torch.autograd.grad(chunked, (depth, feats), grad)):
-        assert torch.equal(g, w)
-    t = plan.tiles
-    torch.library.opcheck(camera._bev_pool_tiles_op, (
-        depth.detach(), camera._channels_last(feats.detach()), *t[:9], t.slots, *plan.pixel_groups,
-        list(plan.bev_shape)))
-
-
-@requires_cuda
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("shape", [(1, 6, 80, 32, 88), (2, 3, 5, 7, 9), (1, 1, 33, 1, 65)])
-def test_channels_last_transpose_on_cuda(dtype, shape, monkeypatch):
+def test_channels_last_transpose_on_cuda(dtype, shape):
     """Contiguous CUDA feats go channels-last by the tiled transpose: whole and partial 32 x 32 tiles, several planes;
     the values are torch's copy's, the gradient passes through unchanged."""
-    monkeypatch.setattr(camera, "CUDA_FORWARD", "staged")
     feats = torch.randn(shape, generator=torch.Generator().manual_seed(2)).to(dtype).cuda().requires_grad_(True)
     rows = camera._channels_last(feats)
     assert "channels_last" in type(rows.grad_fn).__name__  # the op's, not torch's copy (a PermuteBackward)

@@ -57,30 +57,3 @@ def test_bev_pool_forward_registers_allow_six_blocks(forward_overloads):
     assert all(0 < n <= 255 for n in registers.values()), registers
     for vec in ("wp::vec_t<4, wp::float32>", "wp::vec_t<4, wp::float16>"):
         assert registers[forward_overloads[vec].name] <= 40, (vec, registers)
-
-
-def test_staged_forward_sums_eight_points_with_one_feature_load_each():
-    """The staged forward's loop (a native snippet in kernels/frustum.py) reads 8 staged (row, depth) pairs from
-    shared memory and loads the 8 points' feature vectors with one vector load each (16 bytes for float32, 8 for
-    the half types), and nothing else from global memory; the staging block loads 4 points' two ranks and depth."""
-    want = {"wp::vec_t<4, wp::float32>": "ld.global.nc.v4.s32", "wp::vec_t<4, wp::float16>": "ld.global.nc.v2.s32",
-            "wp::vec_t<4, wp::bfloat16>": "ld.global.nc.v2.s32"}
-    overloads = {o.array_types[2]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward_staged")}
-    assert set(overloads) == set(want), sorted(overloads)
-    for vec, load in want.items():
-        blocks = overloads[vec].blocks.values()
-        loop = [ins for ins in blocks if global_ops(ins, "ld.global") == Counter({load: 8})]
-        assert loop and sum(i.startswith("ld.shared.v2") for i in loop[0]) == 8, vec
-        assert any(sum(global_ops(ins, "ld.global").values()) == 12 for ins in blocks), vec
-
-
-def test_tile_forward_sums_rows_from_shared_memory_only():
-    """The tile forward's row loop (a native snippet in kernels/frustum.py), unrolled by 4: per 4 rows, 8 shared
-    16-byte loads (a row's 4 segment weights and 4 channels) and 64 FMAs, no global load; the same for every data
-    type (the staged rows are float)."""
-    overloads = kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward_tiles")
-    assert len(overloads) == 3, [o.array_types for o in overloads]
-    for o in overloads:
-        loops = [ins for ins in o.blocks.values() if sum(i.startswith("fma.rn.f32") for i in ins) == 64]
-        assert len(loops) == 1, o.array_types
-        assert sum(i.startswith("ld.shared.v4") for i in loops[0]) == 8 and not global_ops(loops[0], "ld.global")

@@ -20,7 +20,6 @@ point up to one cell *below* the lower bound lands in cell 0; pass
 from __future__ import annotations
 
 import functools
-import os
 from typing import List, NamedTuple, Sequence, Tuple
 
 import torch
@@ -238,79 +237,6 @@ def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int, destina
 DEFAULT_CHUNK = 64  # points per thread: the H100 sweep in bench/RESULTS.md (8..1024) found 64 as fast as unchunked
 
 
-class SegmentTiles(NamedTuple):
-    """The CUDA forward's segments of a one-z-cell plan (kernels/frustum.py bev_pool_forward_tiles): a segment is the
-    kept points of one frustum line (camera, depth bin, pixel column; its fH <= 32 rows) in one BEV cell.
-
-    * segment_rows int32 [S]: bit v set when row v of the line is one of the segment's points.
-    * segment_depth int32 [S]: flat depth index of the line's row 0 (row v: + v * fW).
-    * segment_dest int32 [S]: its cell (the cell's only segment) or ``-1 - slot``.
-    * tile_first / tile_count / tile_pixel int32 [T]: a tile's segments ``[first, first + count)``, at most
-      ``kernels.frustum.TILE_SEGMENTS``, all of one pixel column, whose row 0 is flat pixel ``tile_pixel``.
-    * run_slot / run_slots / run_dest int32 [R]: the cells of several segments (their slots, consecutive, in
-      segment order) and the empty cells (0 slots: zeros), in cell order.
-    * slots: the number of slots.
-
-    Segments come in (camera, column, depth bin, cell) order; a cell's slots in that order too.
-    """
-
-    segment_rows: Tensor
-    segment_depth: Tensor
-    segment_dest: Tensor
-    tile_first: Tensor
-    tile_count: Tensor
-    tile_pixel: Tensor
-    run_slot: Tensor
-    run_slots: Tensor
-    run_dest: Tensor
-    slots: int
-
-    def to(self, device) -> "SegmentTiles":
-        return SegmentTiles(*(t.to(device) for t in self[:9]), self.slots)
-
-
-def segment_tiles(ranks_depth: Tensor, ranks_bev: Tensor, depth_shape: Sequence[int], cells: int) -> SegmentTiles:
-    """The :class:`SegmentTiles` of a plan's kept points (``ranks_depth`` / ``ranks_bev``, sorted by cell, stable)
-    on ``cells`` BEV cells (one z cell: a line's rows then fall in a few cells). Warp kernels, two stable sorts and
-    a few scans on the ranks' device; two host syncs read the sizes."""
-    b, n, d, fh, fw = depth_shape
-    if fh > K.TILE_ROWS:
-        raise ValueError(f"segment tiles need fH <= {K.TILE_ROWS} (a row a bit), got depth_shape {list(depth_shape)}")
-    i32 = dict(dtype=torch.int32, device=ranks_depth.device)
-    ranks_depth, ranks_bev = ranks_depth.to(torch.int32).contiguous(), ranks_bev.to(torch.int32).contiguous()
-    points, columns = ranks_depth.shape[0], b * n * fw
-    lines = ray_order(ranks_depth, depth_shape)
-    by_line = torch.sort(lines, stable=True).indices.to(torch.int32)  # the ranks are sorted by cell: (line, cell)
-    heads, segment_id = torch.empty(points, **i32), torch.empty(points, **i32)
-    _warp.launch(K.mark_segments, points, [by_line, lines, ranks_bev], [heads], ranks_depth)
-    _warp.scan(heads, segment_id, inclusive=True)
-    segments = int(segment_id[-1]) if points else 0  # host sync 1
-    segment_rows, segment_depth, segment_cell, segment_column = (torch.empty(segments, **i32) for _ in range(4))
-    _warp.launch(K.lay_segments, points, [by_line, lines, ranks_depth, ranks_bev, heads, segment_id, d, fh, fw],
-                 [segment_rows, segment_depth, segment_cell, segment_column], ranks_depth)
-    # segments come by column: each column's run [first, end) in tiles; each cell's segments (sorted by cell, stable)
-    column_first, column_end = torch.zeros(columns, **i32), torch.zeros(columns, **i32)
-    _warp.launch(K.group_bounds, segments, [torch.arange(segments, **i32), segment_column], [column_first, column_end],
-                 ranks_depth)
-    tile_end = torch.cumsum(-(-(column_end - column_first) // K.TILE_SEGMENTS), 0, dtype=torch.int32)
-    by_cell = torch.sort(segment_cell, stable=True).indices.to(torch.int32)
-    cell_first, cell_end = torch.zeros(cells, **i32), torch.zeros(cells, **i32)
-    _warp.launch(K.group_bounds, segments, [by_cell, segment_cell], [cell_first, cell_end], ranks_depth)
-    per_cell = cell_end - cell_first  # 1: the segment writes its cell; else a run of that many slots (0: zeros)
-    slot_end = torch.cumsum(torch.where(per_cell > 1, per_cell, 0), 0, dtype=torch.int32)
-    run_end = torch.cumsum(per_cell != 1, 0, dtype=torch.int32)
-    tiles, slots, runs = torch.stack([tile_end[-1], slot_end[-1], run_end[-1]]).tolist()  # host sync 2
-    tile_first, tile_count, tile_pixel = (torch.empty(tiles, **i32) for _ in range(3))
-    _warp.launch(K.lay_tiles, columns, [column_first, column_end, tile_end, K.TILE_SEGMENTS, fh, fw],
-                 [tile_first, tile_count, tile_pixel], ranks_depth)
-    segment_dest = torch.empty(segments, **i32)
-    run_slot, run_slots, run_dest = (torch.empty(runs, **i32) for _ in range(3))
-    _warp.launch(K.lay_cells, cells, [cell_first, cell_end, slot_end, run_end, by_cell],
-                 [segment_dest, run_slot, run_slots, run_dest], ranks_depth)
-    return SegmentTiles(segment_rows, segment_depth, segment_dest, tile_first, tile_count, tile_pixel, run_slot,
-                        run_slots, run_dest, slots)
-
-
 class BEVPoolPlan(NamedTuple):
     """Which frustum points reach which BEV cell, for a fixed calibration (tensors only; see :func:`bev_pool_plan`).
 
@@ -340,13 +266,9 @@ class BEVPoolPlan(NamedTuple):
     pool: Schedule
     depth_shape: tuple[int, int, int, int, int]
     bev_shape: tuple[int, int, int, int]
-    tiles: SegmentTiles | None = None
 
     def to(self, device) -> "BEVPoolPlan":
-        moved = BEVPoolPlan(*(t.to(device) for t in self[:10]), self.pool.to(device), self.depth_shape, self.bev_shape)
-        if self.tiles is not None:
-            return moved._replace(tiles=self.tiles.to(device))
-        return _with_tiles(moved)
+        return BEVPoolPlan(*(t.to(device) for t in self[:10]), self.pool.to(device), self.depth_shape, self.bev_shape)
 
     @property
     def device(self) -> torch.device:
@@ -355,10 +277,8 @@ class BEVPoolPlan(NamedTuple):
     def storage_key(self) -> tuple:
         """Address and size of each of the plan's tensors, with the schedule's slot count and completeness: what a
         CUDA graph of bev_pool over this plan depends on (it reads the tensors by address)."""
-        tiles = () if self.tiles is None else self.tiles[:9]
-        tensors = (*self[:10], *self.pool[:6], *tiles)
-        return (*((t.data_ptr(), t.numel()) for t in tensors), self.pool.slots, self.pool.complete,
-                None if self.tiles is None else self.tiles.slots)
+        tensors = (*self[:10], *self.pool[:6])
+        return (*((t.data_ptr(), t.numel()) for t in tensors), self.pool.slots, self.pool.complete)
 
     @property
     def pixel_groups(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -399,16 +319,7 @@ def bev_pool_plan(
     depth_shape = tuple(geometry.shape[:5])
     pool = schedule(starts, lengths, cells, chunk, b * counts[0] * counts[1] * counts[2],
                     ray_order(tensors[0][starts.long()], depth_shape))
-    return _with_tiles(BEVPoolPlan(*tensors, pool, depth_shape, (b, counts[2], counts[0], counts[1])))
-
-
-def _with_tiles(plan: BEVPoolPlan) -> BEVPoolPlan:
-    """plan with its :class:`SegmentTiles` where the tile forward would take them (CUDA_FORWARD "tiles", a CUDA
-    plan of one z cell and fH <= 32 rows), else as it is."""
-    b, gz, gx, gy = plan.bev_shape
-    if CUDA_FORWARD != "tiles" or plan.device.type != "cuda" or gz != 1 or plan.depth_shape[3] > K.TILE_ROWS:
-        return plan
-    return plan._replace(tiles=segment_tiles(plan.ranks_depth, plan.ranks_bev, plan.depth_shape, b * gx * gy))
+    return BEVPoolPlan(*tensors, pool, depth_shape, (b, counts[2], counts[0], counts[1]))
 
 
 def ray_order(ranks_depth: Tensor, depth_shape: Sequence[int]) -> Tensor:
@@ -511,25 +422,13 @@ def _(geometry, lo, size, counts, exact_bevfusion):
 
 # --- bev_pool -----------------------------------------------------------------------------
 
-# bev_pool's CUDA forward: "chunks" (bev_pool_forward, the measured default) or one of two designs that have not yet
-# run on a GPU (written in sessions whose device time went on refused starts): "staged" (bev_pool_forward_staged, the
-# design that ran 10% faster than the cell-chunk loop in CUDA C) and "tiles" (bev_pool_forward_tiles over the plan's
-# SegmentTiles, built with the plan when this is set). Either of the two also takes the tiled channels-last transpose
-# (transpose_planes). Read from ATTBEV_CUDA_FORWARD when this module is imported; their CUDA tests set it; time them
-# against the default (tools/camera_kernels.py, bench/RESULTS.md) before making one the default.
-CUDA_FORWARDS = ("chunks", "staged", "tiles")
-CUDA_FORWARD = os.environ.get("ATTBEV_CUDA_FORWARD", "chunks")
-if CUDA_FORWARD not in CUDA_FORWARDS:
-    raise ValueError(f"ATTBEV_CUDA_FORWARD must be one of {CUDA_FORWARDS}, got {CUDA_FORWARD!r}")
-
 
 def _channels_last(feats: Tensor) -> Tensor:
-    """feats [B, N, C, fH, fW] with channels-last storage ([B, N, fH, fW, C] in memory): read in place if it is; with
-    a CUDA_FORWARD other than "chunks" a contiguous CUDA tensor by one tiled transpose (:func:`_channels_last_op`),
-    else by torch's copy."""
+    """feats [B, N, C, fH, fW] with channels-last storage ([B, N, fH, fW, C] in memory): read in place if it is; a
+    contiguous CUDA tensor by one tiled transpose (:func:`_channels_last_op`), any other by torch's copy."""
     if feats.permute(0, 1, 3, 4, 2).is_contiguous():
         return feats
-    if CUDA_FORWARD != "chunks" and feats.device.type == "cuda" and feats.is_contiguous():
+    if feats.device.type == "cuda" and feats.is_contiguous():
         return _mode.call(_channels_last_op, feats)
     return feats.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
 
@@ -537,7 +436,7 @@ def _channels_last(feats: Tensor) -> Tensor:
 @_mode.custom_op("attbev::channels_last")
 def _channels_last_op(feats: Tensor) -> Tensor:
     """Contiguous CUDA feats [B, N, C, fH, fW], the same values in channels-last storage (kernels/frustum.py
-    transpose_planes: torch's permuted copy took ~9 us of the real rig's forward on the H100 and H200)."""
+    transpose_planes)."""
     b, n, c, h, w = feats.shape
     rows = feats.new_empty((b, n, h, w, c))
     tiles = b * n * -(-c // 32) * -(-(h * w) // 32)
@@ -588,44 +487,24 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
     b, gz, gx, gy = plan.bev_shape
     # One z cell (BEVFusion): pool cell-major, the threads of a cell writing one coalesced row, and hand the
     # buffer out as the [B, C, X, Y] tensor it is in channels_last memory format (no transposing copy).
-    if _tiled(plan, depth, feats):
-        out = _mode.call(_bev_pool_tiles_op, *_forward_inputs(depth, feats),
-                         *(t.contiguous() for t in plan.tiles[:9]), plan.tiles.slots,
-                         *(t.contiguous() for t in plan.pixel_groups), list(plan.bev_shape))
-    else:
-        out = _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.pixel_groups,
-                    list(plan.bev_shape), gx * gy if gz > 1 else 1)
+    out = _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.pixel_groups, list(plan.bev_shape),
+                gx * gy if gz > 1 else 1)
     return out if gz > 1 else out.view(b, gx, gy, feats.shape[2]).permute(0, 3, 1, 2)
-
-
-def _tiled(plan: BEVPoolPlan, depth: Tensor, feats: Tensor) -> bool:
-    """Whether the forward takes kernels/frustum.py's bev_pool_forward_tiles: the plan has its SegmentTiles (see
-    CUDA_FORWARD), on CUDA, half types or float32, rows of whole 4-vectors that its shared memory holds."""
-    c = feats.shape[2]
-    dtype = _warp.wp_dtype(torch.promote_types(depth.dtype, feats.dtype))
-    return (plan.tiles is not None and depth.device.type == "cuda" and dtype in K.BEV_POOL_FORWARD_TILES
-            and c % 4 == 0 and c // 4 <= K.TILE_MAX_C4)
 
 
 def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: Schedule,
           pixel_groups: Sequence[Tensor], bev_shape: List[int], out_inner: int) -> Tensor:
     """The bev_pool op in depth/feats' promoted dtype (half types read as they are, summed in float32); checks done by
     the callers."""
+    dtype = torch.promote_types(depth.dtype, feats.dtype)
     # The op takes each tensor as its own argument: lists of tensors cost autograd a pytree walk per call.
     # The kernels index their 1-D arrays as contiguous (kernels/common.py load_item): no-ops for plans' tensors.
     return _mode.call(
         _bev_pool_op,
-        *_forward_inputs(depth, feats), ranks_depth.contiguous(), ranks_feat.contiguous(),
-        *(t.contiguous() for t in pool[:6]), pool.slots, pool.complete,
+        depth.to(dtype).contiguous(), _channels_last(feats.to(dtype)), ranks_depth.contiguous(),
+        ranks_feat.contiguous(), *(t.contiguous() for t in pool[:6]), pool.slots, pool.complete,
         *(t.contiguous() for t in pixel_groups), bev_shape, out_inner,
     )
-
-
-def _forward_inputs(depth: Tensor, feats: Tensor) -> tuple[Tensor, Tensor]:
-    """depth and feats in the dtype they promote to, as the forward ops read them: depth contiguous, feats with
-    channels-last storage."""
-    dtype = torch.promote_types(depth.dtype, feats.dtype)
-    return depth.to(dtype).contiguous(), _channels_last(feats.to(dtype))
 
 
 def _bev_out_shape(feats: Tensor, bev_shape: List[int]) -> tuple[int, int, int, int]:
@@ -650,14 +529,6 @@ def _vec4_rows(t: Tensor, channels: int) -> Tensor:
     return rows if _warp.aligned(rows, min(rows.shape[1] * rows.element_size(), 16)) else rows.clone()
 
 
-def _staged(depth: Tensor, c: int, out_inner: int) -> bool:
-    """Whether the forward takes kernels/frustum.py's bev_pool_forward_staged (switched on, CUDA, half types or float32,
-    cell-major rows of whole 4-vectors, blocks of at most 1,024 threads) rather than bev_pool_forward."""
-    return (CUDA_FORWARD == "staged" and depth.device.type == "cuda"
-            and _warp.wp_dtype(depth.dtype) in K.BEV_POOL_FORWARD_STAGED and c % 4 == 0 and out_inner == 1
-            and K.STAGED_CHUNKS * c // 4 <= 1024)
-
-
 @_mode.custom_op("attbev::bev_pool")
 def _bev_pool_op(
     depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, chunk_start: Tensor, chunk_length: Tensor,
@@ -674,19 +545,11 @@ def _bev_pool_op(
     partial = depth.new_empty((pool_slots, c), dtype=_checks.accumulator_dtype(depth.dtype))
     rows = _vec4_rows(feats, c)  # held until the launch is queued (a descriptor does not keep its tensor alive)
     wt = _warp.wp_dtype(depth.dtype)
-    chunks, c4 = chunk_start.shape[0], -(-c // 4)
-    schedule_args = [ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest]
-    if _staged(depth, c, out_inner):
-        per_block = K.STAGED_CHUNKS * c4
-        _warp.launch(
-            K.BEV_POOL_FORWARD_STAGED[wt], -(-chunks // K.STAGED_CHUNKS) * per_block,
-            [_flat(depth), _warp.arg(rows, 1), *schedule_args, chunks, c4],
-            [_warp.arg(out.view(-1, 4), 1), _warp.arg(partial.view(-1, 4), 1)], depth, block_dim=per_block,
-        )
-    else:
-        _warp.launch(K.BEV_POOL_FORWARD[wt], (chunks, c4),
-                     [_flat(depth), _warp.arg(rows, 1), *schedule_args, c, out_inner], [out.view(-1), partial.view(-1)],
-                     depth)
+    _warp.launch(
+        K.BEV_POOL_FORWARD[wt], (chunk_start.shape[0], -(-c // 4)),
+        [_flat(depth), _warp.arg(rows, 1), ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest, c, out_inner],
+        [out.view(-1), partial.view(-1)], depth,
+    )
     _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
                  [partial.view(-1), run_slot, run_slots, run_dest, c, out_inner], [out.view(-1)], depth)
     return out
@@ -740,11 +603,11 @@ def _(grad_out, depth, feats, *_):
     return torch.empty_like(depth), torch.empty_like(feats)
 
 
-def _save_pool_inputs(ctx, inputs, pixel_groups, out_inner: int) -> None:
-    """What the backward of a bev_pool forward op takes from its inputs: depth, feats (the first two) and the pixel
-    groups; out_inner of its output layout."""
-    ctx.save_for_backward(inputs[0], inputs[1], *pixel_groups)
-    ctx.out_inner, ctx.plan_inputs = out_inner, len(inputs) - 2
+def _bev_pool_setup(ctx, inputs, output):
+    (depth, feats, _ranks_depth, _ranks_feat, *_schedule, _slots, _complete, pixel_ranks_depth, pixel_ranks_bev,
+     pixel_starts, pixel_lengths, _bev_shape, out_inner) = inputs
+    ctx.save_for_backward(depth, feats, pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths)
+    ctx.out_inner = out_inner
 
 
 def _bev_pool_backward(ctx, grad_out):
@@ -752,51 +615,10 @@ def _bev_pool_backward(ctx, grad_out):
     acc = _checks.accumulator_dtype(depth.dtype)  # the backward kernels run in float32 for half types
     grad_depth, grad_feats = _mode.call(_bev_pool_backward_op, grad_out.to(acc), depth.to(acc), feats.to(acc),
                                         *pixel_groups, ctx.out_inner)
-    return (grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)) + (None,) * ctx.plan_inputs  # none for the plan
+    return (grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)) + (None,) * 16  # none for the plan
 
 
-# _bev_pool_op's inputs end (pixel groups, bev_shape, out_inner)
-_mode.register_autograd(
-    _bev_pool_op, _bev_pool_backward,
-    lambda ctx, inputs, output: _save_pool_inputs(ctx, inputs, inputs[-6:-2], inputs[-1]),
-)
-
-
-@_mode.custom_op("attbev::bev_pool_tiles")
-def _bev_pool_tiles_op(
-    depth: Tensor, feats: Tensor, segment_rows: Tensor, segment_depth: Tensor, segment_dest: Tensor,
-    tile_first: Tensor, tile_count: Tensor, tile_pixel: Tensor, run_slot: Tensor, run_slots: Tensor, run_dest: Tensor,
-    slots: int, pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, pixel_starts: Tensor, pixel_lengths: Tensor,
-    bev_shape: List[int],
-) -> Tensor:
-    """bev_pool's forward by the plan's :class:`SegmentTiles` (their fields, in order), cell-major: CUDA, one z cell,
-    feats channels-last storage of C % 4 == 0 channels. pixel_*: the plan's pixel groups (the backward's)."""
-    c, (fh, fw) = feats.shape[2], depth.shape[3:]
-    out = depth.new_empty(_bev_out_shape(feats, bev_shape))  # every cell is written: by its segment or its run
-    partial = depth.new_empty((slots, c), dtype=_checks.accumulator_dtype(depth.dtype))
-    rows = _vec4_rows(feats, c)  # held until the launch is queued
-    wt, threads = _warp.wp_dtype(depth.dtype), K.TILE_SEGMENTS // 4 * (c // 4)
-    _warp.launch(
-        K.BEV_POOL_FORWARD_TILES[wt], tile_first.shape[0] * threads,
-        [_flat(depth), _warp.arg(rows, 1), segment_rows, segment_depth, segment_dest, tile_first, tile_count,
-         tile_pixel, fh, fw, c // 4],
-        [_warp.arg(out.view(-1, 4), 1), _warp.arg(partial.view(-1, 4), 1)], depth, block_dim=threads,
-    )
-    _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
-                 [partial.view(-1), run_slot, run_slots, run_dest, c, 1], [out.view(-1)], depth)
-    return out
-
-
-@_bev_pool_tiles_op.register_fake
-def _(depth, feats, *args):
-    return depth.new_empty(_bev_out_shape(feats, args[-1]))
-
-
-# _bev_pool_tiles_op's inputs end (pixel groups, bev_shape); its output is cell-major
-_mode.register_autograd(
-    _bev_pool_tiles_op, _bev_pool_backward,
-    lambda ctx, inputs, output: _save_pool_inputs(ctx, inputs, inputs[-5:-1], 1),
-)
+_mode.register_autograd(_bev_pool_op, _bev_pool_backward, _bev_pool_setup)
 
 
 def bev_pool_reference(

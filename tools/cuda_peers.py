@@ -8,7 +8,10 @@ with nvcc (so not shipped, not a dependency) and launched through ctypes on torc
   loads), with ``__ldg`` and 32-bit indexing, P points loaded before they are used and G 4-channel groups a thread;
   <4, 1> is the Warp kernel's loop: what it costs without Warp's code generation. ``staged`` variants first load
   each chunk's point indices and depth values together into shared memory (a chunk's threads share the loads),
-  then sum reading them there. Timed alone against the Warp forward kernel alone.
+  then sum reading them there. ``warp`` variants give each chunk a warp, whose lanes load 32 points' indices and
+  depth values with one coalesced load each and pass them on by shuffles (no shared memory, no barrier). Timed alone
+  against the Warp forward kernel alone. ``transpose_rows<PIX>``: channels-first feats to channels-last, a block
+  per PIX pixels and all channels, timed against the op's Warp transpose and torch's copy.
 
 Each is checked against ``camera.bev_pool`` (float32, channels-last feats, the real rig) before it is timed; times are
 torch.profiler CUDA kernel sums per call (mean of 30 calls after 3), as tools/camera_kernels.py. ptxas' register
@@ -139,12 +142,98 @@ __global__ void chunk_pool_staged(const float* __restrict__ depth, const float4*
   if (dest >= 0) out[dest * c4 + g] = acc; else partial[(-1 - dest) * c4 + g] = acc;
 }
 
+// A warp per chunk: its 32 lanes load 32 of the chunk's points' (pixel row offset, depth value) pairs with one
+// coalesced load each (no shared memory, no barrier), then every lane below c4 sums its 4 channels over those
+// points, taking each point's pair from the lane that loaded it (two shuffles) and loading only the feature vector,
+// P points in flight. Lanes c4..31 only load pairs (c4 <= 32: at most 128 channels). Same order of the sums.
+template <int P>
+__global__ void warp_pool(const float* __restrict__ depth, const float4* __restrict__ feats,
+                          const int* __restrict__ rd, const int* __restrict__ rf,
+                          const int* __restrict__ chunk_start, const int* __restrict__ chunk_length,
+                          const int* __restrict__ chunk_dest, int chunks, int c4,
+                          float4* __restrict__ out, float4* __restrict__ partial) {
+  const int j = (int)((blockIdx.x * (long)blockDim.x + threadIdx.x) >> 5), lane = threadIdx.x & 31;
+  if (j >= chunks) return;  // the whole warp: j is the warp's
+  const int k = __ldg(chunk_start + j), n = __ldg(chunk_length + j);
+  const int g = lane < c4 ? lane : 0;  // lanes past the row read channel group 0 (cached) and store nothing
+  float4 acc = make_float4(0.f, 0.f, 0.f, 0.f);
+  for (int base = 0; base < n; base += 32) {
+    const int m = min(32, n - base);
+    int my_row = 0;
+    float my_depth = 0.f;  // lanes past the chunk's end: weight 0
+    if (lane < m) {
+      my_row = __ldg(rf + k + base + lane) * c4;
+      my_depth = __ldg(depth + __ldg(rd + k + base + lane));
+    }
+    int p = 0;
+    for (; p + P <= m; p += P) {
+      int row[P];
+      float d[P];
+      float4 v[P];
+#pragma unroll
+      for (int q = 0; q < P; ++q) {
+        row[q] = __shfl_sync(0xffffffffu, my_row, p + q);
+        d[q] = __shfl_sync(0xffffffffu, my_depth, p + q);
+      }
+#pragma unroll
+      for (int q = 0; q < P; ++q) v[q] = __ldg(feats + row[q] + g);
+#pragma unroll
+      for (int q = 0; q < P; ++q) add_point(acc, d[q], v[q]);
+    }
+    for (; p < m; ++p) {
+      const int row = __shfl_sync(0xffffffffu, my_row, p);
+      const float d = __shfl_sync(0xffffffffu, my_depth, p);
+      add_point(acc, d, __ldg(feats + row + g));
+    }
+  }
+  if (lane < c4) {
+    const int dest = __ldg(chunk_dest + j);
+    if (dest >= 0) out[dest * c4 + g] = acc; else partial[(-1 - dest) * c4 + g] = acc;
+  }
+}
+
+#define WARP_POOL(P, BLOCK) warp_pool<P><<<(unsigned)(((long)chunks * 32 + BLOCK - 1) / BLOCK), BLOCK, 0, stream>>>( \
+    depth, feats, rd, rf, chunk_start, chunk_length, chunk_dest, chunks, c4, out, partial)
+
 #define STAGED(CPB, P) chunk_pool_staged<CPB, P><<<(unsigned)((chunks + CPB - 1) / CPB), CPB * c4, \
     CPB * chunk * sizeof(int2), stream>>>(depth, feats, rd, rf, chunk_start, chunk_length, chunk_dest, chunks, c4, \
     chunk, out, partial)
 
 #define CHUNK_POOL(P, G) chunk_pool<P, G><<<(unsigned)(((long)chunks * (c4 / G) + 255) / 256), 256, 0, stream>>>( \
     depth, feats, rd, rf, chunk_start, chunk_length, chunk_dest, chunks, c4, out, partial)
+
+// feats [planes, C, P] to [planes, P, C] with a block per PIX pixels of a plane and all its C channels: reads along
+// P (PIX * 4 bytes a channel), the block's output one contiguous run of PIX * C values, written as float4.
+template <int PIX>
+__global__ void transpose_rows(const float* __restrict__ src, int channels, int pixels, float* __restrict__ dst) {
+  extern __shared__ float tile[];  // [channels][PIX + 1]
+  const int tiles = (pixels + PIX - 1) / PIX, plane = blockIdx.x / tiles, p0 = (blockIdx.x - plane * tiles) * PIX;
+  const long long base = (long long)plane * channels * pixels;
+  const int np = min(PIX, pixels - p0);
+  for (int i = threadIdx.x; i < channels * PIX; i += blockDim.x) {
+    const int c = i / PIX, p = i - c * PIX;
+    if (p < np) tile[c * (PIX + 1) + p] = __ldg(src + base + (long long)c * pixels + p0 + p);
+  }
+  __syncthreads();
+  float4* out = reinterpret_cast<float4*>(dst + base + (long long)p0 * channels);  // channels % 4 == 0
+  const int c4 = channels / 4;
+  for (int i = threadIdx.x; i < np * c4; i += blockDim.x) {
+    const int p = i / c4, c = (i - p * c4) * 4;
+    out[i] = make_float4(tile[c * (PIX + 1) + p], tile[(c + 1) * (PIX + 1) + p], tile[(c + 2) * (PIX + 1) + p],
+                         tile[(c + 3) * (PIX + 1) + p]);
+  }
+}
+
+extern "C" void launch_transpose(int pix, const float* src, int planes, int channels, int pixels, float* dst,
+                                 cudaStream_t stream) {
+  const unsigned blocks = (unsigned)(planes * ((pixels + pix - 1) / pix));
+  const size_t smem = (size_t)channels * (pix + 1) * sizeof(float);
+  switch (pix) {
+    case 16: transpose_rows<16><<<blocks, 256, smem, stream>>>(src, channels, pixels, dst); break;
+    case 32: transpose_rows<32><<<blocks, 256, smem, stream>>>(src, channels, pixels, dst); break;
+    case 64: transpose_rows<64><<<blocks, 256, smem, stream>>>(src, channels, pixels, dst); break;
+  }
+}
 
 extern "C" void launch_chunk_pool(int variant, const float* depth, const float4* feats, const int* rd, const int* rf,
                                   const int* chunk_start, const int* chunk_length, const int* chunk_dest, int chunks,
@@ -156,17 +245,22 @@ extern "C" void launch_chunk_pool(int variant, const float* depth, const float4*
 """
 
 
-# launch_chunk_pool's variants, numbered in this order: CHUNK_POOL(points in flight, 4-channel groups a thread)
-# and STAGED(chunks a block, points in flight)
+# launch_chunk_pool's variants, numbered in this order: CHUNK_POOL(points in flight, 4-channel groups a thread),
+# STAGED(chunks a block, points in flight) and WARP_POOL(points in flight, threads a block)
 VARIANTS = [("CHUNK_POOL", 4, 1), ("CHUNK_POOL", 8, 1), ("CHUNK_POOL", 2, 1), ("CHUNK_POOL", 4, 2),
             ("CHUNK_POOL", 2, 2), ("CHUNK_POOL", 1, 4), ("STAGED", 8, 4), ("STAGED", 8, 8), ("STAGED", 12, 4),
             ("STAGED", 16, 4), ("STAGED", 4, 4), ("STAGED", 16, 8), ("STAGED", 6, 8), ("STAGED", 10, 8),
-            ("STAGED", 8, 16), ("STAGED", 4, 8)]
+            ("STAGED", 8, 16), ("STAGED", 4, 8), ("WARP_POOL", 4, 256), ("WARP_POOL", 8, 256), ("WARP_POOL", 2, 256),
+            ("WARP_POOL", 8, 128), ("WARP_POOL", 8, 512), ("WARP_POOL", 16, 256)]
+
+
+TRANSPOSE_PIXELS = (16, 32, 64)  # transpose_rows' pixels a block
 
 
 def variant_name(variant: int) -> str:
     kind, a, b = VARIANTS[variant]
-    return f"<{a} points, {b} group(s)>" if kind == "CHUNK_POOL" else f"staged <{a} chunks a block, {b} points>"
+    return {"CHUNK_POOL": f"<{a} points, {b} group(s)>", "STAGED": f"staged <{a} chunks a block, {b} points>",
+            "WARP_POOL": f"warp <{a} points, blocks of {b}>"}[kind]
 
 
 def build() -> ctypes.CDLL:
@@ -239,6 +333,18 @@ def main() -> None:
     def bev(rows):  # cell-major rows [cells, C] -> the op's [B, Z*C, X, Y]
         return rows.view(b, gz, gx, gy, c).permute(0, 1, 4, 2, 3).reshape(b, -1, gx, gy)
 
+    feats_cf = feats_cl.contiguous()  # channels-first storage, as a conv writes it
+    rows_cf = torch.empty_like(feats)
+
+    def transpose(pix):
+        lib.launch_transpose(ctypes.c_int(pix), ptr(feats_cf), ctypes.c_int(6), ctypes.c_int(c), ctypes.c_int(32 * 88),
+                             ptr(rows_cf), stream())
+
+    for pix in TRANSPOSE_PIXELS:
+        rows_cf.zero_()
+        transpose(pix)
+        print(f"transpose_rows <{pix}> equal to torch's copy:", torch.equal(rows_cf, feats))
+
     ours = camera.bev_pool(depth, feats_cl, plan)
     print("v2_peer max |diff| vs bev_pool:", (bev(v2()) - ours).abs().max().item())
     # the runs of several chunks: their slots summed (the Warp op's second pass; here for the check only)
@@ -257,8 +363,13 @@ def main() -> None:
         ("bev_pool_forward (Warp) alone",
          kernel_us(lambda: camera.bev_pool(depth, feats_cl, plan), lambda name: "bev_pool_forward" in name)),
         *((f"chunk_pool {variant_name(i)} (CUDA C) alone",
-           kernel_us(lambda i=i: chunks(i), lambda name: "chunk_pool" in name)) for i in range(len(VARIANTS))),
+           kernel_us(lambda i=i: chunks(i), lambda name: "_pool" in name)) for i in range(len(VARIANTS))),
         ("v2_peer (CUDA C) + its zero fill", kernel_us(v2)),
+        ("channels-last transpose (Warp transpose_planes)",
+         kernel_us(lambda: camera._channels_last(feats_cf), lambda name: "transpose" in name)),
+        ("channels-last copy (torch)", kernel_us(lambda: feats_cf.permute(0, 1, 3, 4, 2).contiguous())),
+        *((f"transpose_rows <{pix} pixels a block> (CUDA C)", kernel_us(lambda pix=pix: transpose(pix)))
+          for pix in TRANSPOSE_PIXELS),
     ]
     print(torch.cuda.get_device_name(), f"{plan.interval_starts.shape[0]} intervals, "
           f"{pool.chunk_start.shape[0]} chunks, {plan.ranks_depth.shape[0]} points")

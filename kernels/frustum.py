@@ -17,7 +17,8 @@ from typing import Any
 
 import warp as wp
 
-from .common import DATA_ACCUMULATOR_TYPES, VEC4_TYPES, load_item, load_vector, store_four, warp_sum
+from .common import (DATA_ACCUMULATOR_TYPES, VEC4_TYPES, VECTOR_ACCESS, load_item, load_vector, store_four,
+                     warp_sum)
 
 # Backward kernels are written out; Warp's adjoints are never generated.
 wp.set_module_options({"enable_backward": False})
@@ -382,6 +383,126 @@ def bev_pool_forward(
     store_chunk(acc, chunk_dest[j], g * 4, channels, out_inner, out, partial)
 
 
+# bev_pool's CUDA forward for half types and float32 with cell-major rows of whole 4-vectors (BEVFusion's case) when
+# no chunk holds more than STAGED_POINTS points (the plan's default chunk): the cell-chunk sum with each chunk's
+# (feature row, depth) pairs staged in shared memory first. A chunk's c4 threads load its points' two ranks and depth
+# values together (coalesced rank loads, all of the chunk's depth gathers in flight at once), one barrier, then each
+# sums its 4 channels reading the pairs there (a broadcast), so per point a warp issues one global load (its feature
+# vectors) where bev_pool_forward issues four, two of them behind the others. Same sums in the same order as
+# bev_pool_forward. On the H100 (bench/RESULTS.md, 2026-12-21) the op's forward ran 81.4 us against the loop's 85.7
+# with channels-first feats, 74.0 against 77.6 channels-last, 65.0 against 74.2 in float16; a version that staged
+# longer chunks in rounds of STAGED_POINTS (a barrier vote a round: 46 registers against 34) ran 91.4, so longer
+# chunks take bev_pool_forward. Shared memory and barriers have no CPU form: CUDA only, STAGED_CHUNKS chunks a block
+# (blocks of STAGED_CHUNKS * c4 threads, the launch a whole number of blocks).
+STAGED_CHUNKS = 8
+STAGED_POINTS = 64
+# the data types summed in float32 (the snippet's accumulator and partial rows)
+STAGED_TYPES = tuple(t for t, a in DATA_ACCUMULATOR_TYPES if a is wp.float32)
+
+_STAGED_FORWARD = """
+#if defined(__CUDA_ARCH__)
+    using T = decltype(wp::add(*depth.data, *depth.data));
+    using V = decltype(wp::add(*feats.data, *feats.data));  // 4 channels of T: 16 or 8 bytes
+    constexpr int CHUNKS = @CHUNKS@, POINTS = @POINTS@;
+    __shared__ int2 staged[CHUNKS * POINTS];  // per chunk of the block: (feature row offset, depth bits)
+    const int lc = threadIdx.x / c4, g = threadIdx.x - lc * c4;
+    const int j = blockIdx.x * (blockDim.x / c4) + lc;
+    int2* mine = staged + lc * POINTS;
+@VECTOR_ACCESS@
+    auto load_float4 = [&](const auto* p) {  // one 16- / 8-byte read-only load, widened to float
+        const auto v = vector_load(p);
+        return make_float4(static_cast<float>(v.c[0]), static_cast<float>(v.c[1]), static_cast<float>(v.c[2]),
+                           static_cast<float>(v.c[3]));
+    };
+    auto store_sum = [&](int dest, const float4& acc) {  // to the cell's row of out (as T) or slot -1 - dest
+        if (dest >= 0) {
+            V r;
+            r.c[0] = T(acc.x); r.c[1] = T(acc.y); r.c[2] = T(acc.z); r.c[3] = T(acc.w);
+            vector_store(out.data + dest * c4 + g, r);
+        } else {
+            vector_store(partial.data + (-1 - dest) * c4 + g, wp::vec4(acc.x, acc.y, acc.z, acc.w));
+        }
+    };
+    auto depth_bits = [&](int q) {  // float32 depth through the read-only cache
+        if constexpr (sizeof(T) == 4) {
+            return __float_as_int(__ldg(reinterpret_cast<const float*>(depth.data) + q));
+        } else {
+            return __float_as_int(static_cast<float>(depth.data[q]));
+        }
+    };
+    auto add = [](float4& acc, int2 e, float4 f) {
+        const float d = __int_as_float(e.y);
+        acc.x += d * f.x; acc.y += d * f.y; acc.z += d * f.z; acc.w += d * f.w;
+    };
+    int k = 0, n = 0;  // n <= POINTS (the op's condition)
+    if (j < chunks) {
+        k = __ldg(chunk_start.data + j);
+        n = __ldg(chunk_length.data + j);
+    }
+    float4 acc = make_float4(0.f, 0.f, 0.f, 0.f);
+    for (int i = g; i < n; i += c4) {
+        const int q = k + i;
+        mine[i] = make_int2(__ldg(ranks_feat.data + q) * c4, depth_bits(__ldg(ranks_depth.data + q)));
+    }
+    __syncthreads();  // the block's only barrier: threads past the last chunk return after it
+    if (j >= chunks) return;
+    int i = 0;
+    for (; i + 8 <= n; i += 8) {  // 8 feature loads in flight
+        int2 e[8];
+        float4 f[8];
+#pragma unroll
+        for (int p = 0; p < 8; ++p) e[p] = mine[i + p];
+#pragma unroll
+        for (int p = 0; p < 8; ++p) f[p] = load_float4(feats.data + (e[p].x + g));
+#pragma unroll
+        for (int p = 0; p < 8; ++p) add(acc, e[p], f[p]);
+    }
+    for (; i < n; ++i) add(acc, mine[i], load_float4(feats.data + (mine[i].x + g)));
+    store_sum(__ldg(chunk_dest.data + j), acc);
+#endif
+""".replace("@CHUNKS@", str(STAGED_CHUNKS)).replace("@POINTS@", str(STAGED_POINTS)).replace(
+    "@VECTOR_ACCESS@", VECTOR_ACCESS)
+
+for _t in STAGED_TYPES:
+
+    @wp.func_native(_STAGED_FORWARD)
+    def staged_chunk_sums(
+        depth: wp.array[_t],
+        feats: wp.array[VEC4_TYPES[_t]],
+        ranks_depth: wp.array[wp.int32],
+        ranks_feat: wp.array[wp.int32],
+        chunk_start: wp.array[wp.int32],
+        chunk_length: wp.array[wp.int32],
+        chunk_dest: wp.array[wp.int32],
+        chunks: int,
+        c4: int,
+        out: wp.array[VEC4_TYPES[_t]],
+        partial: wp.array[wp.vec4f],
+    ): ...
+
+
+@wp.kernel
+def bev_pool_forward_staged(
+    depth: wp.array[Any],
+    feats: wp.array[Any],
+    ranks_depth: wp.array[wp.int32],
+    ranks_feat: wp.array[wp.int32],
+    chunk_start: wp.array[wp.int32],
+    chunk_length: wp.array[wp.int32],
+    chunk_dest: wp.array[wp.int32],
+    chunks: int,
+    c4: int,
+    # outputs
+    out: wp.array[Any],
+    partial: wp.array[wp.vec4f],
+):
+    """bev_pool_forward's sums for chunks of at most STAGED_POINTS points and cell-major rows of c4 4-vectors of
+    dtype T (out [cells * c4], partial [slots * c4] float32); feats [pixels * c4] 4-vectors of T. CUDA only: blocks
+    of STAGED_CHUNKS * c4 threads, thread (chunk j, group g) as above, the launch a whole number of blocks."""
+    staged_chunk_sums(depth, feats, ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest, chunks, c4, out,
+                      partial)
+
+
 # feats [planes, C, P] (channels-first) copied to [planes, P, C] (channels-last, what the pools read): a block of
 # 32 x 8 threads moves one 32 x 32 tile of a plane through shared memory, so that both the reads (along P) and the
 # writes (along C) coalesce: 8.6 us on the real rig's feats on the H100, ~1 us less than torch's permuted copy
@@ -715,6 +836,11 @@ BEV_POOL_FORWARD = {
     t: wp.overload(bev_pool_forward, {"depth": wp.array[t], "feats": wp.array[VEC4_TYPES[t]], "out": wp.array[t],
                                       "partial": wp.array[a]})
     for t, a in DATA_ACCUMULATOR_TYPES
+}
+BEV_POOL_FORWARD_STAGED = {
+    t: wp.overload(bev_pool_forward_staged, {"depth": wp.array[t], "feats": wp.array[VEC4_TYPES[t]],
+                                             "out": wp.array[VEC4_TYPES[t]]})
+    for t in STAGED_TYPES
 }
 TRANSPOSE_PLANES = {
     t: wp.overload(transpose_planes, {"src": wp.array[t], "dst": wp.array[t]})

@@ -149,6 +149,32 @@ def test_bev_pool_z_layout_and_channels_last(device, c):
 
 
 @requires_cuda
+@pytest.mark.parametrize("dtype, chunk, c", [
+    (torch.float32, 2, 80), (torch.float32, camera.DEFAULT_CHUNK, 80), (torch.float32, 1000, 80),
+    (torch.float16, camera.DEFAULT_CHUNK, 80), (torch.bfloat16, 2, 80), (torch.float32, camera.DEFAULT_CHUNK, 12),
+    (torch.float32, camera.DEFAULT_CHUNK, 132),
+])
+def test_bev_pool_staged_forward_on_cuda(dtype, chunk, c, monkeypatch):
+    """On CUDA, cell-major rows of whole 4-vectors in chunks of at most 64 points take the staged forward
+    (kernels/frustum.py): chunks of 2 points (slots) and of 64; 3, 20 and 33 4-vectors a row (a chunk's threads
+    within one warp, across two). Against the float64 reference, and bit for bit against bev_pool_forward (the same
+    sums in the same order). Chunks of up to 162 points take bev_pool_forward."""
+    dev = torch.device("cuda")
+    geometry = camera.frustum_geometry_reference(*random_rig(2, 3), **SMALL).to(dev)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS, chunk=chunk)
+    assert int(plan.pool.chunk_length.max()) == min(chunk, 162) and plan.pool.chunk == chunk
+    depth, feats = (t.to(dtype) for t in pool_inputs(geometry, c=c, device=dev))
+    assert camera._staged(depth, c, 1, plan.pool.chunk) == (chunk <= 64)
+    got = camera.bev_pool(depth, feats, plan)
+    want = camera.bev_pool_reference(depth.double(), feats.double(), geometry, **BOUNDS)
+    tol = {torch.float32: dict(rtol=1e-5, atol=1e-5), torch.float16: dict(rtol=2e-3, atol=1e-3),
+           torch.bfloat16: dict(rtol=1e-2, atol=1e-2)}
+    torch.testing.assert_close(got.double(), want, **tol[dtype])
+    monkeypatch.setattr(camera, "_staged", lambda *args: False)
+    assert torch.equal(got, camera.bev_pool(depth, feats, plan))
+
+
+@requires_cuda
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("shape", [(1, 6, 80, 32, 88), (2, 3, 5, 7, 9), (1, 1, 33, 1, 65)])
 def test_channels_last_transpose_on_cuda(dtype, shape):
@@ -402,11 +428,12 @@ def test_opcheck(device):
     feats_cl = camera._channels_last(feats.detach()).requires_grad_(True)
     assert plan.pool.complete  # every cell has a chunk: no zero fill
     for complete in (True, False):
-        torch.library.opcheck(
-            torch.ops.attbev.bev_pool,
-            (depth, feats_cl, *plan[:2], *plan.pool[:6], plan.pool.slots, complete, *plan.pixel_groups,
-             list(plan.bev_shape), 40 * 40),
-        )
+        for out_inner in (40 * 40, 1):  # C planes; cell-major rows (on CUDA the staged forward)
+            torch.library.opcheck(
+                torch.ops.attbev.bev_pool,
+                (depth, feats_cl, *plan[:2], *plan.pool[:6], plan.pool.slots, complete, plan.pool.chunk,
+                 *plan.pixel_groups, list(plan.bev_shape), out_inner),
+            )
     out = camera.bev_pool(depth, feats, plan)
     torch.library.opcheck(
         torch.ops.attbev.bev_pool_backward,

@@ -182,6 +182,7 @@ class Schedule(NamedTuple):
     * slots: the number of slots (int, known without a sync).
     * complete: every destination has a chunk (empty ones a chunk of length 0, which writes zeros), so the
       output needs no zero fill.
+    * chunk: no chunk is longer than this (the ``chunk`` it was cut with).
     """
 
     chunk_start: Tensor
@@ -191,10 +192,11 @@ class Schedule(NamedTuple):
     run_slots: Tensor
     run_dest: Tensor
     slots: int
-    complete: bool = False
+    complete: bool
+    chunk: int
 
     def to(self, device) -> "Schedule":
-        return Schedule(*(t.to(device) for t in self[:6]), self.slots, self.complete)
+        return Schedule(*(t.to(device) for t in self[:6]), self.slots, self.complete, self.chunk)
 
 
 def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int, destinations: int | None = None,
@@ -231,7 +233,8 @@ def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int, destina
         chunk_dest[total:] = torch.nonzero_static(~written, size=empties).squeeze(1)  # no sync
         chunk_start[total:] = 0
         chunk_length[total:] = 0
-    return Schedule(chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest, slots, destinations is not None)
+    return Schedule(chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest, slots, destinations is not None,
+                    chunk)
 
 
 DEFAULT_CHUNK = 64  # points per thread: the H100 sweep in bench/RESULTS.md (8..1024) found 64 as fast as unchunked
@@ -278,7 +281,7 @@ class BEVPoolPlan(NamedTuple):
         """Address and size of each of the plan's tensors, with the schedule's slot count and completeness: what a
         CUDA graph of bev_pool over this plan depends on (it reads the tensors by address)."""
         tensors = (*self[:10], *self.pool[:6])
-        return (*((t.data_ptr(), t.numel()) for t in tensors), self.pool.slots, self.pool.complete)
+        return (*((t.data_ptr(), t.numel()) for t in tensors), self.pool.slots, self.pool.complete, self.pool.chunk)
 
     @property
     def pixel_groups(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -502,7 +505,7 @@ def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor,
     return _mode.call(
         _bev_pool_op,
         depth.to(dtype).contiguous(), _channels_last(feats.to(dtype)), ranks_depth.contiguous(),
-        ranks_feat.contiguous(), *(t.contiguous() for t in pool[:6]), pool.slots, pool.complete,
+        ranks_feat.contiguous(), *(t.contiguous() for t in pool[:6]), pool.slots, pool.complete, pool.chunk,
         *(t.contiguous() for t in pixel_groups), bev_shape, out_inner,
     )
 
@@ -529,11 +532,19 @@ def _vec4_rows(t: Tensor, channels: int) -> Tensor:
     return rows if _warp.aligned(rows, min(rows.shape[1] * rows.element_size(), 16)) else rows.clone()
 
 
+def _staged(depth: Tensor, c: int, out_inner: int, chunk: int) -> bool:
+    """Whether the forward takes kernels/frustum.py's bev_pool_forward_staged rather than bev_pool_forward: CUDA,
+    half types or float32, cell-major rows of whole 4-vectors, blocks of at most 1,024 threads, chunks of at most
+    STAGED_POINTS points (the plan's default chunk; longer ones would need staging rounds, measured slower)."""
+    return (depth.device.type == "cuda" and _warp.wp_dtype(depth.dtype) in K.BEV_POOL_FORWARD_STAGED
+            and c % 4 == 0 and out_inner == 1 and K.STAGED_CHUNKS * c // 4 <= 1024 and chunk <= K.STAGED_POINTS)
+
+
 @_mode.custom_op("attbev::bev_pool")
 def _bev_pool_op(
     depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, chunk_start: Tensor, chunk_length: Tensor,
     chunk_dest: Tensor, run_slot: Tensor, run_slots: Tensor, run_dest: Tensor, pool_slots: int, pool_complete: bool,
-    pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, pixel_starts: Tensor, pixel_lengths: Tensor,
+    pool_chunk: int, pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, pixel_starts: Tensor, pixel_lengths: Tensor,
     bev_shape: List[int], out_inner: int,
 ) -> Tensor:
     """feats: channels-last storage; chunk_* / run_* / pool_*: the Schedule's fields. out: [B, Z*C, X, Y] buffer;
@@ -545,11 +556,19 @@ def _bev_pool_op(
     partial = depth.new_empty((pool_slots, c), dtype=_checks.accumulator_dtype(depth.dtype))
     rows = _vec4_rows(feats, c)  # held until the launch is queued (a descriptor does not keep its tensor alive)
     wt = _warp.wp_dtype(depth.dtype)
-    _warp.launch(
-        K.BEV_POOL_FORWARD[wt], (chunk_start.shape[0], -(-c // 4)),
-        [_flat(depth), _warp.arg(rows, 1), ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest, c, out_inner],
-        [out.view(-1), partial.view(-1)], depth,
-    )
+    chunks, c4 = chunk_start.shape[0], -(-c // 4)
+    schedule_args = [ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest]
+    if _staged(depth, c, out_inner, pool_chunk):
+        per_block = K.STAGED_CHUNKS * c4
+        _warp.launch(
+            K.BEV_POOL_FORWARD_STAGED[wt], -(-chunks // K.STAGED_CHUNKS) * per_block,
+            [_flat(depth), _warp.arg(rows, 1), *schedule_args, chunks, c4],
+            [_warp.arg(out.view(-1, 4), 1), _warp.arg(partial.view(-1, 4), 1)], depth, block_dim=per_block,
+        )
+    else:
+        _warp.launch(K.BEV_POOL_FORWARD[wt], (chunks, c4),
+                     [_flat(depth), _warp.arg(rows, 1), *schedule_args, c, out_inner], [out.view(-1), partial.view(-1)],
+                     depth)
     _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
                  [partial.view(-1), run_slot, run_slots, run_dest, c, out_inner], [out.view(-1)], depth)
     return out
@@ -604,8 +623,8 @@ def _(grad_out, depth, feats, *_):
 
 
 def _bev_pool_setup(ctx, inputs, output):
-    (depth, feats, _ranks_depth, _ranks_feat, *_schedule, _slots, _complete, pixel_ranks_depth, pixel_ranks_bev,
-     pixel_starts, pixel_lengths, _bev_shape, out_inner) = inputs
+    (depth, feats, _ranks_depth, _ranks_feat, *_schedule, _slots, _complete, _chunk, pixel_ranks_depth,
+     pixel_ranks_bev, pixel_starts, pixel_lengths, _bev_shape, out_inner) = inputs
     ctx.save_for_backward(depth, feats, pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths)
     ctx.out_inner = out_inner
 
@@ -615,7 +634,7 @@ def _bev_pool_backward(ctx, grad_out):
     acc = _checks.accumulator_dtype(depth.dtype)  # the backward kernels run in float32 for half types
     grad_depth, grad_feats = _mode.call(_bev_pool_backward_op, grad_out.to(acc), depth.to(acc), feats.to(acc),
                                         *pixel_groups, ctx.out_inner)
-    return (grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)) + (None,) * 16  # none for the plan
+    return (grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)) + (None,) * 17  # none for the plan
 
 
 _mode.register_autograd(_bev_pool_op, _bev_pool_backward, _bev_pool_setup)

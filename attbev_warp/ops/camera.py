@@ -623,10 +623,10 @@ def _(grad_out, depth, feats, *_):
 
 
 def _bev_pool_setup(ctx, inputs, output):
-    (depth, feats, _ranks_depth, _ranks_feat, *_schedule, _slots, _complete, _chunk, pixel_ranks_depth,
-     pixel_ranks_bev, pixel_starts, pixel_lengths, _bev_shape, out_inner) = inputs
-    ctx.save_for_backward(depth, feats, pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths)
-    ctx.out_inner = out_inner
+    """The backward takes depth, feats and the pixel groups from _bev_pool_op's inputs (they end: pixel groups,
+    bev_shape, out_inner), out_inner (its output's layout) and how many plan inputs get no gradient."""
+    ctx.save_for_backward(inputs[0], inputs[1], *inputs[-6:-2])
+    ctx.out_inner, ctx.plan_inputs = inputs[-1], len(inputs) - 2
 
 
 def _bev_pool_backward(ctx, grad_out):
@@ -634,7 +634,7 @@ def _bev_pool_backward(ctx, grad_out):
     acc = _checks.accumulator_dtype(depth.dtype)  # the backward kernels run in float32 for half types
     grad_depth, grad_feats = _mode.call(_bev_pool_backward_op, grad_out.to(acc), depth.to(acc), feats.to(acc),
                                         *pixel_groups, ctx.out_inner)
-    return (grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)) + (None,) * 17  # none for the plan
+    return (grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)) + (None,) * ctx.plan_inputs  # none for the plan
 
 
 _mode.register_autograd(_bev_pool_op, _bev_pool_backward, _bev_pool_setup)

@@ -122,11 +122,16 @@ def frustum_cells(
     grid: wp.vec3i,
     points_per_sample: int,
     truncate: int,
+    depth_bins: int,
+    pixels: int,
     # outputs
     cell: wp.array[wp.int32],
     kept: wp.array[wp.int32],
+    kept_by_pixel: wp.array[wp.int32],
 ):
-    """BEV cell b * (Z * X * Y) + (z * X + x) * Y + y of each frustum point (rows = x, columns = y), or -1."""
+    """BEV cell b * (Z * X * Y) + (z * X + x) * Y + y of each frustum point (rows = x, columns = y), or -1, and
+    whether it is kept, in frustum order [cams, D, pixels] (kept) and in pixel order [cams, pixels, D]
+    (kept_by_pixel, what group_by_pixel scans)."""
     tid = wp.tid()
     x = cell_index(geometry[tid, 0], lo[0], size[0], grid[0], truncate)
     y = cell_index(geometry[tid, 1], lo[1], size[1], grid[1], truncate)
@@ -139,6 +144,9 @@ def frustum_cells(
         k = 1
     cell[tid] = c
     kept[tid] = k
+    q = tid % pixels
+    camera_bin = tid / pixels
+    kept_by_pixel[((camera_bin / depth_bins) * pixels + q) * depth_bins + camera_bin % depth_bins] = k
 
 
 @wp.kernel
@@ -168,25 +176,18 @@ def sorted_ranks(
     ranks_bev: wp.array[wp.int32],
     ranks_depth: wp.array[wp.int32],
     ranks_feat: wp.array[wp.int32],
-):
-    """The plan's ranks from the sorted (cell, flat index) pairs (the radix sort's buffers, twice as long):
-    ranks_feat = the (b, n, h, w) pixel of the flat index (b, n, d, h, w)."""
-    tid = wp.tid()
-    q = sorted_depth[tid]
-    ranks_bev[tid] = sorted_cells[tid]
-    ranks_depth[tid] = q
-    ranks_feat[tid] = q / (depth_bins * pixels) * pixels + q % pixels
-
-
-@wp.kernel
-def mark_runs(
-    sorted_keys: wp.array[wp.int32],
-    # outputs
     heads: wp.array[wp.int32],
 ):
+    """The plan's ranks from the sorted (cell, flat index) pairs (the radix sort's buffers, twice as long):
+    ranks_feat = the (b, n, h, w) pixel of the flat index (b, n, d, h, w); heads = 1 where a cell's run starts."""
     tid = wp.tid()
+    q = sorted_depth[tid]
+    c = sorted_cells[tid]
+    ranks_bev[tid] = c
+    ranks_depth[tid] = q
+    ranks_feat[tid] = q / (depth_bins * pixels) * pixels + q % pixels
     h = 0
-    if tid == 0 or sorted_keys[tid - 1] != sorted_keys[tid]:
+    if tid == 0 or sorted_cells[tid - 1] != c:
         h = 1
     heads[tid] = h
 
@@ -219,15 +220,17 @@ def run_bounds(
 @wp.kernel
 def ray_keys(
     ranks_depth: wp.array[wp.int32],
+    starts: wp.array[wp.int32],
     depth_bins: int,
     rows: int,
     columns: int,
     # outputs
     keys: wp.array[wp.int32],
 ):
-    """(camera, column, depth bin) of a flat depth index [B*N, D, fH, fW], as one sortable key."""
+    """(camera, column, depth bin) of the flat depth index [B*N, D, fH, fW] of each run's first point, as one
+    sortable key."""
     tid = wp.tid()
-    q = ranks_depth[tid]
+    q = ranks_depth[starts[tid]]
     camera_bin = q / (rows * columns)
     column = (q % (rows * columns)) % columns
     keys[tid] = ((camera_bin / depth_bins) * columns + column) * depth_bins + camera_bin % depth_bins
@@ -259,6 +262,16 @@ def count_chunks(
     counts[3, r] = chunks_of(lengths[by[r]], chunk)
 
 
+@wp.func
+def row_scan(ends: wp.array2d[wp.int32], row: int, i: int) -> int:
+    """Entry i of row ``row``'s inclusive scan, from ``ends``: the inclusive scan of all rows as one (row after row;
+    one flat scan is a few us on the GPU where torch's scan along the rows of a [4, runs] tensor took ~115)."""
+    e = ends[row, i]
+    if row > 0:
+        e -= ends[row - 1, ends.shape[1] - 1]
+    return e
+
+
 @wp.kernel
 def lay_chunks(
     starts: wp.array[wp.int32],
@@ -277,13 +290,13 @@ def lay_chunks(
     run_dest: wp.array[wp.int32],
 ):
     """The chunks of the s-th run in chunk order (run r = by[s]), from count_chunks' counts and their inclusive
-    scans (ends): placed after the chunks of the runs before it in that order; its slots (a run of several
-    chunks) numbered after those of the runs before it in run order, as is its entry in run_slot/slots/dest."""
+    scan (ends, see row_scan): placed after the chunks of the runs before it in that order; its slots (a run of
+    several chunks) numbered after those of the runs before it in run order, as is its entry in run_slot/slots/dest."""
     s = wp.tid()
     r = by[s]
     n = counts[0, r]
-    first = ends[3, s] - n
-    slot = ends[1, r] - counts[1, r]
+    first = row_scan(ends, 3, s) - n
+    slot = row_scan(ends, 1, r) - counts[1, r]
     for i in range(n):
         offset = i * chunk
         chunk_start[first + i] = starts[r] + offset
@@ -293,10 +306,37 @@ def lay_chunks(
         else:
             chunk_dest[first + i] = dests[r]
     if n > 1:
-        m = ends[2, r] - 1
+        m = row_scan(ends, 2, r) - 1
         run_slot[m] = slot
         run_slots[m] = n
         run_dest[m] = dests[r]
+
+
+@wp.kernel
+def lay_empty_chunks(
+    dests: wp.array[wp.int32],
+    first: int,
+    # outputs
+    chunk_start: wp.array[wp.int32],
+    chunk_length: wp.array[wp.int32],
+    chunk_dest: wp.array[wp.int32],
+):
+    """Destination t, if no run has it (dests: the runs' destinations, ascending), as a chunk of length 0 at
+    first + t - (the runs with a destination below t, found by bisection): the destinations no run has, ascending."""
+    t = wp.tid()
+    lo = int(0)
+    hi = dests.shape[0]
+    while lo < hi:
+        mid = (lo + hi) / 2
+        if dests[mid] < t:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo == dests.shape[0] or dests[lo] != t:
+        j = first + t - lo
+        chunk_start[j] = 0
+        chunk_length[j] = 0
+        chunk_dest[j] = t
 
 
 @wp.func
@@ -749,43 +789,36 @@ def pixel_base(q: int, depth_bins: int, pixels: int) -> int:
 
 
 @wp.kernel
-def count_pixel_points(
-    kept: wp.array[wp.int32],
-    depth_bins: int,
-    pixels: int,
-    # outputs
-    counts: wp.array[wp.int32],
-):
-    """Kept frustum points of each (camera, pixel) q, over its depth bins."""
-    q = wp.tid()
-    base = pixel_base(q, depth_bins, pixels)
-    n = int(0)
-    for d in range(depth_bins):
-        n += kept[base + d * pixels]
-    counts[q] = n
-
-
-@wp.kernel
 def group_by_pixel(
-    kept: wp.array[wp.int32],
+    kept_by_pixel: wp.array[wp.int32],
+    pixel_rank: wp.array[wp.int32],
     cell: wp.array[wp.int32],
-    starts: wp.array[wp.int32],
     depth_bins: int,
     pixels: int,
     # outputs
     pixel_ranks_depth: wp.array[wp.int32],
     pixel_ranks_bev: wp.array[wp.int32],
+    starts: wp.array[wp.int32],
+    lengths: wp.array[wp.int32],
 ):
-    """Pixel q's kept points, in depth order, at [starts[q], starts[q] + count): no sort needed."""
-    q = wp.tid()
-    base = pixel_base(q, depth_bins, pixels)
-    t = starts[q]
-    for d in range(depth_bins):
-        i = base + d * pixels
-        if kept[i] == 1:
-            pixel_ranks_depth[t] = i
-            pixel_ranks_bev[t] = cell[i]
-            t += 1
+    """The kept points grouped by (camera, pixel) q, in depth order within a pixel, with no sort: a thread per
+    (q, depth bin) in pixel order, where pixel_rank is the inclusive scan of kept_by_pixel (frustum_cells), so the
+    t-th point in that order goes to pixel_rank[t] - 1; the pixel's depth bin 0 writes its run [starts, + lengths).
+    A thread per point rather than per pixel: 16,896 pixels (the real rig) are too few threads to walk 118 bins
+    each (on the H100 that walk took 92 us and a count before it 13; this kernel takes 21, the pixel-order flags
+    20 more in frustum_cells, their scan ~7: bench/RESULTS.md 2026-12-21)."""
+    t = wp.tid()
+    q = t / depth_bins
+    d = t % depth_bins
+    i = pixel_base(q, depth_bins, pixels) + d * pixels
+    if kept_by_pixel[t] == 1:
+        r = pixel_rank[t] - 1
+        pixel_ranks_depth[r] = i
+        pixel_ranks_bev[r] = cell[i]
+    if d == 0:
+        first = pixel_rank[t] - kept_by_pixel[t]
+        starts[q] = first
+        lengths[q] = pixel_rank[t + depth_bins - 1] - first
 
 
 @wp.kernel

@@ -92,6 +92,8 @@ def test_schedule_cuts_runs_into_chunks(device):
     assert [t.tolist() for t in ordered[3:6]] == [t.tolist() for t in s[3:6]]
     empty = camera.schedule(starts[:0], lengths[:0], dests[:0], chunk=3)
     assert empty.chunk_start.numel() == 0 and empty.slots == 0
+    nothing = camera.schedule(starts[:0], lengths[:0], dests[:0], chunk=3, destinations=3)  # every destination empty
+    assert nothing.chunk_dest.tolist() == [0, 1, 2] and nothing.chunk_length.tolist() == [0, 0, 0]
     with pytest.raises(ValueError, match="chunk must be >= 1"):
         camera.schedule(starts, lengths, dests, chunk=0)
 
@@ -100,7 +102,9 @@ def test_ray_order_is_camera_column_depth_bin():
     shape = (2, 2, 3, 2, 4)  # B, N, D, fH, fW
     bn, d, _, w = torch.meshgrid(*(torch.arange(k) for k in (4, 3, 2, 4)), indexing="ij")
     want = ((bn * 4 + w) * 3 + d).reshape(-1)
-    assert camera.ray_order(torch.arange(math.prod(shape)), shape).tolist() == want.tolist()
+    points = torch.arange(math.prod(shape))
+    assert camera.ray_order(points, points, shape).tolist() == want.tolist()
+    assert camera.ray_order(points.flip(0), torch.tensor([5, 0]), shape).tolist() == want.flip(0)[[5, 0]].tolist()
 
 
 @pytest.mark.parametrize("exact", [False, True])

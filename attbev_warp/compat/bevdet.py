@@ -55,7 +55,7 @@ def bev_pool_v2(
     interval_starts, interval_lengths = i32(interval_starts), i32(interval_lengths)
     first = interval_starts.long()
     pool = camera.schedule(interval_starts, interval_lengths, ranks_bev[first], camera.DEFAULT_CHUNK,
-                           order=camera.ray_order(ranks_depth[first], depth.shape))
+                           order=camera.ray_order(ranks_depth, interval_starts, depth.shape))
     groups = camera.pixel_groups(ranks_depth, ranks_feat, ranks_bev, pixels)
     out = camera._pool(depth, feat.permute(0, 1, 4, 2, 3), ranks_depth, ranks_feat, pool, groups, [b, z, y, x], 1)
     return out.view(b, z, y, x, c).permute(0, 4, 1, 2, 3).contiguous().to(depth.dtype)

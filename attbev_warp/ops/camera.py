@@ -202,13 +202,14 @@ class Schedule(NamedTuple):
 def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int, destinations: int | None = None,
              order: Tensor | None = None) -> Schedule:
     """The :class:`Schedule` of runs ``[starts, starts + lengths)`` with distinct destinations ``dests`` (int [R]
-    each). With ``destinations`` (their range [0, destinations)), each destination no run has gets a chunk of
-    length 0 after the others (the schedule is ``complete``: a 41 MB BEV needs no zero fill first). With ``order``
-    (int [R]), the runs' chunks come in ascending order of it (stable) rather than in the runs' order: what the
-    threads of a block sum then shares inputs in the L1 cache (see :func:`bev_pool_plan`).
+    each). With ``destinations`` (their range [0, destinations); dests then ascending, as a plan's cells are), each
+    destination no run has gets a chunk of length 0 after the others (the schedule is ``complete``: a 41 MB BEV
+    needs no zero fill first). With ``order`` (non-negative int [R]), the runs' chunks come in ascending order of it
+    (stable) rather than in the runs' order: what the threads of a block sum then shares inputs in the L1 cache (see
+    :func:`bev_pool_plan`).
 
-    Two Warp launches and a few torch ops on the runs' device; one host sync reads the numbers of chunks and of
-    slots.
+    Two Warp kernels (three with ``destinations``), a Warp scan, a Warp radix sort (with ``order``) and a few torch
+    ops on the runs' device; one host sync reads the numbers of chunks and of slots.
     """
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
@@ -216,23 +217,27 @@ def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int, destina
     starts, lengths, dests = (t.to(torch.int32).contiguous() for t in (starts, lengths, dests))
     runs = starts.shape[0]
     # a run's chunks stay together and in order: sorting the runs sorts the chunks (stably) by their run's order
-    by = (torch.arange(runs, **i32) if order is None else torch.sort(order, stable=True).indices.to(torch.int32))
+    by = torch.empty(runs if order is None else 2 * runs, **i32)  # 2 * runs: the radix sort's scratch half
+    torch.arange(runs, out=by[:runs])
+    if order is not None:  # a Warp radix sort: a few us on the GPU where torch.sort(stable=True) took ~43
+        keys = torch.empty(2 * runs, **i32)
+        keys[:runs] = order
+        _warp.radix_sort_pairs(keys, by, runs, 31)
+        by = by[:runs]
     counts = torch.empty((4, runs), **i32)
     _warp.launch(K.count_chunks, runs, [lengths, by, chunk], [counts], starts)
-    ends = torch.cumsum(counts, 1, dtype=torch.int32)
+    ends = torch.empty_like(counts)  # the four rows' inclusive scans as one (see kernels/frustum.py row_scan)
+    _warp.scan(counts.view(-1), ends.view(-1), inclusive=True)
     # one host sync: the numbers of chunks, of slots (the chunks of runs of several) and of runs of several
-    total, slots, several = ends[:3, -1].tolist() if runs else (0, 0, 0)
+    e0, e1, e2 = ends[:3, -1].tolist() if runs else (0, 0, 0)
+    total, slots, several = e0, e1 - e0, e2 - e1
     empties = destinations - runs if destinations is not None else 0
     chunk_start, chunk_length, chunk_dest = (torch.empty(total + empties, **i32) for _ in range(3))
     run_slot, run_slots, run_dest = (torch.empty(several, **i32) for _ in range(3))
     _warp.launch(K.lay_chunks, runs, [starts, lengths, dests, by, counts, ends, chunk],
                  [chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest], starts)
     if destinations is not None:  # the destinations no run has, ascending, as chunks of length 0
-        written = torch.zeros(destinations, dtype=torch.bool, device=starts.device)
-        written[dests.long()] = True
-        chunk_dest[total:] = torch.nonzero_static(~written, size=empties).squeeze(1)  # no sync
-        chunk_start[total:] = 0
-        chunk_length[total:] = 0
+        _warp.launch(K.lay_empty_chunks, destinations, [dests, total], [chunk_start, chunk_length, chunk_dest], starts)
     return Schedule(chunk_start, chunk_length, chunk_dest, run_slot, run_slots, run_dest, slots, destinations is not None,
                     chunk)
 
@@ -321,12 +326,13 @@ def bev_pool_plan(
     b = geometry.shape[0]
     depth_shape = tuple(geometry.shape[:5])
     pool = schedule(starts, lengths, cells, chunk, b * counts[0] * counts[1] * counts[2],
-                    ray_order(tensors[0][starts.long()], depth_shape))
+                    ray_order(tensors[0], starts, depth_shape))
     return BEVPoolPlan(*tensors, pool, depth_shape, (b, counts[2], counts[0], counts[1]))
 
 
-def ray_order(ranks_depth: Tensor, depth_shape: Sequence[int]) -> Tensor:
-    """A sort key per frustum point (flat index into depth [B, N, D, fH, fW]): (camera, column, depth bin), int32.
+def ray_order(ranks_depth: Tensor, starts: Tensor, depth_shape: Sequence[int]) -> Tensor:
+    """A sort key per run of points ``ranks_depth`` (flat indices into depth [B, N, D, fH, fW]) that starts at
+    ``starts`` (int [R]): its first point's (camera, column, depth bin), int32 [R].
 
     The pools' chunks go in this order of their cell's first point. A cell's points mostly sit on a few pixel
     columns at one depth bin (with one z cell every row of a column lands near the same spot), and the cell one
@@ -334,9 +340,9 @@ def ray_order(ranks_depth: Tensor, depth_shape: Sequence[int]) -> Tensor:
     L1. On the real rig, 27% of a 12-chunk block's row reads are distinct rows this way, 88% in cell order.
     """
     _, _, d, fh, fw = depth_shape
-    ranks_depth = ranks_depth.to(torch.int32).contiguous()
-    keys = torch.empty_like(ranks_depth)
-    _warp.launch(K.ray_keys, ranks_depth.shape[0], [ranks_depth, d, fh, fw], [keys], ranks_depth)
+    ranks_depth, starts = (t.to(torch.int32).contiguous() for t in (ranks_depth, starts))
+    keys = torch.empty_like(starts)
+    _warp.launch(K.ray_keys, starts.shape[0], [ranks_depth, starts, d, fh, fw], [keys], starts)
     return keys
 
 
@@ -350,12 +356,10 @@ def _bev_grid(xbound, ybound, zbound) -> tuple[List[float], List[float], List[in
     return lo, size, counts
 
 
-def _runs(sorted_keys: Tensor, count: int, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """(starts, lengths, keys) of the runs of equal values in sorted_keys[:count]."""
+def _runs(sorted_keys: Tensor, heads: Tensor, count: int, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(starts, lengths, keys) of the runs of equal values in sorted_keys[:count], whose first items heads marks."""
     dev = like.device
-    heads = torch.empty(count, dtype=torch.int32, device=dev)
     run_id = torch.empty(count, dtype=torch.int32, device=dev)
-    _warp.launch(K.mark_runs, count, [sorted_keys], [heads], like)
     _warp.scan(heads, run_id, inclusive=True)
     runs = int(run_id[count - 1]) if count else 0
     starts, ends, keys = (torch.empty(runs, dtype=torch.int32, device=dev) for _ in range(3))
@@ -380,14 +384,13 @@ def _bev_pool_plan_op(
     dev, total, pixels = geometry.device, geometry[..., 0].numel(), fh * fw
     gx, gy, gz = counts
     i32 = dict(dtype=torch.int32, device=dev)
-    cell = torch.empty(total, **i32)
-    kept = torch.empty(total, **i32)
-    kept_rank = torch.empty(total, **i32)
+    cell, kept, kept_by_pixel, kept_rank = (torch.empty(total, **i32) for _ in range(4))
     _warp.launch(
         K.frustum_cells,
         total,
-        [geometry.view(total, 3), wp.vec3(lo), wp.vec3(size), wp.vec3i(counts), total // max(b, 1), int(exact_bevfusion)],
-        [cell, kept],
+        [geometry.view(total, 3), wp.vec3(lo), wp.vec3(size), wp.vec3i(counts), total // max(b, 1), int(exact_bevfusion),
+         d, pixels],
+        [cell, kept, kept_by_pixel],
         geometry,
     )
     _warp.scan(kept, kept_rank, inclusive=True)
@@ -397,19 +400,17 @@ def _bev_pool_plan_op(
     sorted_depth = torch.empty(2 * k, **i32)
     _warp.launch(K.compact_frustum_points, total, [cell, kept, kept_rank], [sorted_cells, sorted_depth], geometry)
     _warp.radix_sort_pairs(sorted_cells, sorted_depth, k, max((b * gz * gx * gy - 1).bit_length(), 1))
-    ranks_bev, ranks_depth, ranks_feat = (torch.empty(k, **i32) for _ in range(3))
-    _warp.launch(K.sorted_ranks, k, [sorted_cells, sorted_depth, d, pixels], [ranks_bev, ranks_depth, ranks_feat],
+    ranks_bev, ranks_depth, ranks_feat, heads = (torch.empty(k, **i32) for _ in range(4))
+    _warp.launch(K.sorted_ranks, k, [sorted_cells, sorted_depth, d, pixels], [ranks_bev, ranks_depth, ranks_feat, heads],
                  geometry)
-    interval_starts, interval_lengths, interval_cells = _runs(ranks_bev, k, geometry)
-    # Group by pixel straight from the frustum order (a pixel's points are its depth bins).
-    pixel_lengths = torch.empty(b * n * pixels, **i32)
-    pixel_starts = torch.empty(b * n * pixels, **i32)
-    pixel_ranks_depth = torch.empty(k, **i32)
-    pixel_ranks_bev = torch.empty(k, **i32)
-    _warp.launch(K.count_pixel_points, b * n * pixels, [kept, d, pixels], [pixel_lengths], geometry)
-    _warp.scan(pixel_lengths, pixel_starts, inclusive=False)
-    _warp.launch(K.group_by_pixel, b * n * pixels, [kept, cell, pixel_starts, d, pixels],
-                 [pixel_ranks_depth, pixel_ranks_bev], geometry)
+    interval_starts, interval_lengths, interval_cells = _runs(ranks_bev, heads, k, geometry)
+    # Group by pixel straight from the frustum order (a pixel's points are its depth bins): kept_rank's storage
+    # takes the pixel-order scan (the compaction above was its last reader).
+    pixel_starts, pixel_lengths = (torch.empty(b * n * pixels, **i32) for _ in range(2))
+    pixel_ranks_depth, pixel_ranks_bev = (torch.empty(k, **i32) for _ in range(2))
+    _warp.scan(kept_by_pixel, kept_rank, inclusive=True)
+    _warp.launch(K.group_by_pixel, total, [kept_by_pixel, kept_rank, cell, d, pixels],
+                 [pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths], geometry)
     return (ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, interval_cells,
             pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths)
 

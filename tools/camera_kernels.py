@@ -2,8 +2,9 @@
 32x88, C=80, 360x360), forward (channels-first, channels-last and float16 inputs) and forward + backward, and the
 plan's build time, for whichever attbev_warp is first on the path, with a checksum of the outputs so two builds can
 be compared (tools/compare_wheels.sh). The cases are the bench's camera family's own (our side only). CUDA:
-torch.profiler's kernel sums, mean of 30 calls, twice, after 3, and the plan's wall time (median of 30: its target
-is wall time); on CPU the harness's wall time, to try the tool.
+torch.profiler's kernel sums, mean of 30 calls, twice, after 3, and first of all the plan's wall time (median of
+30: its target is wall time; measured before any profiler runs, since after one the same plan took ~260 µs more on
+the H100, bench/RESULTS.md 2026-12-21); on CPU the harness's wall time, to try the tool.
 
     PYTHONPATH=/tmp/site python tools/camera_kernels.py [device]      (default cuda)
 """
@@ -23,9 +24,11 @@ print(attbev_warp.__file__, torch.cuda.get_device_name(dev) if dev.type == "cuda
 print("checksums (float64 sums of the float32 / float16 forwards):",
       *(float(cases[n]().double().sum()) for n in names[1:3]), flush=True)
 timer, what = (time_kernels, "kernels") if dev.type == "cuda" else (time_wall, "wall")
+if dev.type == "cuda":
+    for _ in range(3):
+        cases["bev_pool_plan"]()
+    print(f"bev_pool_plan: wall {time_wall(cases['bev_pool_plan'], dev, 30):.1f} us", flush=True)
 for name in names:
     for _ in range(3):
         cases[name]()
     print(f"{name}: {what} {' / '.join(f'{timer(cases[name], dev, 30):.1f}' for _ in range(2))} us", flush=True)
-if dev.type == "cuda":
-    print(f"bev_pool_plan: wall {time_wall(cases['bev_pool_plan'], dev, 30):.1f} us", flush=True)

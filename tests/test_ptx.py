@@ -63,9 +63,12 @@ def test_staged_forward_stages_once_and_sums_eight_points_a_step():
     """The staged forward (a native snippet in kernels/frustum.py) has one barrier and at most 34 registers (its
     version with staging rounds took 42-46 and ran 10 us slower than the loop on the H100); its loop reads 8 staged
     (row, depth) pairs from shared memory and loads the 8 points' feature vectors with one vector load each (16 bytes
-    for float32, 8 for the half types), nothing else from global memory."""
+    for float32, 8 for the half types), nothing else from global memory; a cell's sum goes out by one streaming
+    (evict-first) vector store."""
     want = {"wp::vec_t<4, wp::float32>": "ld.global.nc.v4.s32", "wp::vec_t<4, wp::float16>": "ld.global.nc.v2.s32",
             "wp::vec_t<4, wp::bfloat16>": "ld.global.nc.v2.s32"}
+    stores = {"wp::vec_t<4, wp::float32>": "st.global.cs.v4.s32", "wp::vec_t<4, wp::float16>": "st.global.cs.v2.s32",
+              "wp::vec_t<4, wp::bfloat16>": "st.global.cs.v2.s32"}
     overloads = {o.array_types[2]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward_staged")}
     assert set(overloads) == set(want), sorted(overloads)
     registers = kernel_registers("attbev_warp.kernels.frustum", "bev_pool_forward_staged")
@@ -75,3 +78,4 @@ def test_staged_forward_stages_once_and_sums_eight_points_a_step():
         assert sum(i.startswith("bar.") for ins in o.blocks.values() for i in ins) == 1, vec  # no vote (bar.red)
         loop = [ins for ins in o.blocks.values() if global_ops(ins, "ld.global") == Counter({load: 8})]
         assert loop and sum(i.startswith("ld.shared.v2") for i in loop[0]) == 8, vec
+        assert sum(global_ops(ins, "st.global.cs")[stores[vec]] for ins in o.blocks.values()) == 1, vec

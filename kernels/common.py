@@ -35,7 +35,9 @@ _OFFSET = {"i": "i", "i, j": "static_cast<long long>(i) * a.shape[1] + j"}
 
 # CUDA C++ lambdas the snippets share: vector_load(p) reads the value at p, vector_store(p, v) writes v's bytes there;
 # an 8- or 16-byte value with one instruction (ld.global.nc.v2 / v4 through the read-only cache, st.global.v2 / v4),
-# other sizes as they are. Bits go through int2 / int4 (memcpy), since a wp vector has only its scalar's alignment.
+# other sizes as they are. vector_store(p, v, true) makes that one store streaming (st.global.cs, evict-first), for
+# data written once and not read again soon. Bits go through int2 / int4 (memcpy), since a wp vector has only its
+# scalar's alignment.
 VECTOR_ACCESS = """
     auto vector_load = [](const auto* p) {
         using V = decltype(wp::add(*p, *p));
@@ -51,15 +53,23 @@ VECTOR_ACCESS = """
         }
         return v;
     };
-    auto vector_store = [](auto* p, auto v) {
+    auto vector_store = [](auto* p, auto v, bool streaming = false) {
         if constexpr (sizeof(v) == 16) {
             int4 bits;
             memcpy(&bits, &v, 16);
-            *reinterpret_cast<int4*>(p) = bits;
+            if (streaming) {
+                __stcs(reinterpret_cast<int4*>(p), bits);
+            } else {
+                *reinterpret_cast<int4*>(p) = bits;
+            }
         } else if constexpr (sizeof(v) == 8) {
             int2 bits;
             memcpy(&bits, &v, 8);
-            *reinterpret_cast<int2*>(p) = bits;
+            if (streaming) {
+                __stcs(reinterpret_cast<int2*>(p), bits);
+            } else {
+                *reinterpret_cast<int2*>(p) = bits;
+            }
         } else {
             memcpy(p, &v, sizeof(v));  // compiled for every caller's types (no template to discard it); not taken
         }

@@ -460,15 +460,7 @@ _STAGED_FORWARD = """
             r.c[0] = T(acc.x); r.c[1] = T(acc.y); r.c[2] = T(acc.z); r.c[3] = T(acc.w);
             // a streaming (evict-first) store: the BEV is written once and not read here, so its 41 MB need not
             // push the feature rows and depth values out of L2 (0.3-0.8 us less on the H100, RESULTS 2026-12-21)
-            if constexpr (sizeof(V) == 16) {
-                int4 bits;
-                memcpy(&bits, &r, 16);
-                __stcs(reinterpret_cast<int4*>(out.data + dest * c4 + g), bits);
-            } else {
-                int2 bits;
-                memcpy(&bits, &r, 8);
-                __stcs(reinterpret_cast<int2*>(out.data + dest * c4 + g), bits);
-            }
+            vector_store(out.data + dest * c4 + g, r, true);
         } else {
             vector_store(partial.data + (-1 - dest) * c4 + g, wp::vec4(acc.x, acc.y, acc.z, acc.w));
         }

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from attbev_warp import ops
 from attbev_warp.bench.harness import Case
 from attbev_warp.nn import CBAM, cbam_reference
 
@@ -40,10 +41,20 @@ def cases(device: torch.device) -> list[Case]:
             fn(xg).sum().backward()
         return run
 
+    def inference(fn, t):  # forwards as a detector runs them: no autograd (the spatial BatchNorm is folded, cached)
+        def run():
+            with torch.no_grad():
+                return fn(t)
+        return run
+
     size = "1x256x180x180"
+    pooled = ops.spatial_pool(x)
+    conv_bn = lambda p: torch.sigmoid(module.spatial_bn(module.spatial(p)))  # noqa: E731
     out = [
-        Case("cbam fwd fp32", size, lambda: module(x), lambda: eager(x)),
-        Case("cbam fwd fp32 (vs compiled)", size, lambda: module(x), lambda: compiled(x)),
+        Case("cbam fwd fp32", size, inference(module, x), inference(eager, x)),
+        Case("cbam fwd fp32 (vs compiled)", size, inference(module, x), inference(compiled, x)),
+        Case("cbam spatial attention (vs conv + BN + sigmoid)", "1x2x180x180, k=7",
+             inference(module.spatial_scale, pooled), inference(conv_bn, pooled)),
         Case("cbam fwd+bwd fp32", size, fwd_bwd(module), fwd_bwd(eager)),
         Case("cbam fwd+bwd fp32 (vs compiled)", size, fwd_bwd(module), fwd_bwd(compiled)),
     ]
@@ -54,5 +65,6 @@ def cases(device: torch.device) -> list[Case]:
             out.append(Case("cbam fwd fp32 CUDA graph (vs eager graph)", size, ours, ref))
     for dtype in (torch.float16, torch.bfloat16):
         half, xh = CBAM(256).to(device, dtype).eval(), x.to(dtype)
-        out.append(Case(f"cbam fwd {str(dtype)[6:]}", size, lambda m=half, t=xh: m(t), lambda m=half, t=xh: cbam_reference(m, t)))
+        out.append(Case(f"cbam fwd {str(dtype)[6:]}", size, inference(half, xh),
+                        inference(lambda t, m=half: cbam_reference(m, t), xh)))
     return out

@@ -6,10 +6,14 @@
 # [B, C, H*W] map x of dtype T (float16, bfloat16, float32, float64), with
 # accumulators and scales of dtype A (float32 for the half types, else T):
 #   * channel pool: sum, max and arg-max over H*W per row (b, c): lanes of a
-#     row, then lanes combined twice (every pass has enough threads),
+#     row (enough threads to stream x), then the lanes combined: by a warp a
+#     row on CUDA (each lane in order, then register shuffles), by one thread
+#     a row on the CPU (whose kernels run serially anyway),
 #   * spatial pool: sum, max and arg-max over C of x * channel_scale per
 #     (b, pixel): channel groups, then the groups combined,
 #   * cbam_apply: x * channel_scale * spatial_scale,
+#   * spatial attention: sigmoid(conv_k(pooled) + bias) of the [B, 2, H, W]
+#     spatial pool (its backward is torch's convolution gradients),
 # and their backward kernels (a max's gradient goes to the saved arg-max).
 # Every reduction has a fixed order and no atomics: bit-identical results.
 #
@@ -22,7 +26,8 @@ from typing import Any
 
 import warp as wp
 
-from .common import DATA_ACCUMULATOR_TYPES, takes_max
+from .common import (DATA_ACCUMULATOR_TYPES, VEC4_TYPES, half_warp_sum, load_item, load_vector, store_vector,
+                     takes_max, warp_best_lane, warp_read, warp_sum)
 
 # Backward kernels are written out; Warp's adjoint would misplace a max's gradient.
 wp.set_module_options({"enable_backward": False})
@@ -106,24 +111,6 @@ def channel_pool_partials(
 
 
 @wp.kernel
-def channel_pool_combine(
-    part_sum: wp.array2d[Any],
-    part_max: wp.array2d[Any],
-    part_arg: wp.array2d[wp.int32],
-    # outputs
-    out_sum: wp.array2d[Any],
-    out_max: wp.array2d[Any],
-    out_arg: wp.array2d[wp.int32],
-):
-    """Fewer lanes: out lane j combines in lanes j, j + out_lanes, ..."""
-    r, j = wp.tid()
-    acc, best, arg = combine_lanes(part_sum, part_max, part_arg, r, j, out_sum.shape[1])
-    out_sum[r, j] = acc
-    out_max[r, j] = best
-    out_arg[r, j] = arg
-
-
-@wp.kernel
 def channel_pool_finish(
     part_sum: wp.array2d[Any],
     part_max: wp.array2d[Any],
@@ -139,6 +126,31 @@ def channel_pool_finish(
     avg[r] = avg.dtype(acc / part_sum.dtype(count))
     mx[r] = mx.dtype(best)
     arg[r] = best_arg
+
+
+@wp.kernel
+def channel_pool_finish_warp(
+    part_sum: wp.array2d[Any],
+    part_max: wp.array2d[Any],
+    part_arg: wp.array2d[wp.int32],
+    count: int,
+    # outputs
+    avg: wp.array[Any],
+    mx: wp.array[Any],
+    arg: wp.array[wp.int32],
+):
+    """A CUDA warp a row (launch (rows, 32)): lane l combines partials l, l + 32, ... in order (coalesced across the
+    warp), then the 32 lane results meet by shuffles. On the H100 the thread-a-row finish and the pass before it that
+    cut 1,024 lanes to 32 took 14.9 + 9.7 us for 256 rows (bench/RESULTS.md, 2026-12-13)."""
+    r, lane = wp.tid()
+    acc, best, best_arg = combine_lanes(part_sum, part_max, part_arg, r, lane, 32)
+    total = warp_sum(acc)
+    winner = warp_best_lane(best, best_arg)
+    best, best_arg = warp_read(best, winner), warp_read(best_arg, winner)
+    if lane == 0:
+        avg[r] = avg.dtype(total / part_sum.dtype(count))
+        mx[r] = mx.dtype(best)
+        arg[r] = best_arg
 
 
 @wp.kernel
@@ -330,22 +342,43 @@ def apply_channel_grad_partials(
 def sum_lanes(
     part: wp.array2d[Any],
     # outputs
-    out: wp.array2d[Any],
+    out: wp.array[Any],
 ):
-    """Fewer lanes of partial sums: out lane j adds in lanes j, j + out_lanes, ... in lane order."""
-    r, j = wp.tid()
-    step = out.shape[1]
+    """out[r] = the sum of row r's lane partials in lane order (one thread a row: the CPU's finish)."""
+    r = wp.tid()
     n = part.shape[1]
     acc = out.dtype(0.0)
-    i = j
-    while i + 3 * step < n:
-        s0, s1, s2, s3 = part[r, i], part[r, i + step], part[r, i + 2 * step], part[r, i + 3 * step]
-        acc = acc + s0 + s1 + s2 + s3
-        i += UNROLL * step
+    i = int(0)
+    while i + 3 < n:
+        acc = acc + part[r, i] + part[r, i + 1] + part[r, i + 2] + part[r, i + 3]
+        i += UNROLL
     while i < n:
         acc += part[r, i]
-        i += step
-    out[r, j] = acc
+        i += 1
+    out[r] = acc
+
+
+@wp.kernel
+def sum_lanes_warp(
+    part: wp.array2d[Any],
+    # outputs
+    out: wp.array[Any],
+):
+    """out[r] = the sum of row r's lane partials by a CUDA warp a row (launch (rows, 32)): lane l adds partials l,
+    l + 32, ... in order, then the lanes meet by shuffles (a fixed order)."""
+    r, lane = wp.tid()
+    n = part.shape[1]
+    acc = out.dtype(0.0)
+    i = lane
+    while i + 96 < n:
+        acc = acc + part[r, i] + part[r, i + 32] + part[r, i + 64] + part[r, i + 96]
+        i += UNROLL * 32
+    while i < n:
+        acc += part[r, i]
+        i += 32
+    total = warp_sum(acc)
+    if lane == 0:
+        out[r] = total
 
 
 @wp.kernel
@@ -354,16 +387,20 @@ def cbam_apply_forward(
     channel_scale: wp.array[Any],
     spatial_scale: wp.array[Any],
     channels: int,
-    pixels: int,
+    quads: int,
     # outputs
     out: wp.array[Any],
 ):
-    """Flat over [B, C, HW]: out = x * channel_scale[b, c] * spatial_scale[b, p] (also the x-gradient, x = grad_y)."""
-    i = wp.tid()
-    row = i / pixels
-    b = row / channels
-    p = i - row * pixels
-    out[i] = out.dtype(channel_scale.dtype(x[i]) * channel_scale[row] * spatial_scale[b * pixels + p])
+    """out = x * channel_scale[b, c] * spatial_scale[b, p] (also the x-gradient, x = grad_y), 4 pixels a thread:
+    x and out are [B * C * quads] 4-vectors of T (each row's H*W pixels, zero-padded to quads * 4), spatial_scale
+    [B * quads] 4-vectors of A, channel_scale [B * C] of A. One 8- or 16-byte access a vector and no division a
+    pixel: a thread a pixel moved the 66 MB of [1, 256, 180, 180] at 1.3 TB/s on the H100 (RESULTS.md, 2026-12-13)."""
+    row, q = wp.tid()
+    i = row * quads + q
+    scale = channel_scale[row]
+    v = wp.cw_mul(wp.vector(load_vector(x, i), dtype=channel_scale.dtype) * scale,
+                  load_vector(spatial_scale, (row / channels) * quads + q))
+    store_vector(out, i, out.dtype(v))
 
 
 @wp.kernel
@@ -408,6 +445,47 @@ def sum_groups(
     out[b, p] = acc
 
 
+@wp.kernel
+def spatial_attention_forward(
+    pooled: wp.array[Any],
+    weight: wp.array[Any],
+    bias: wp.array[Any],
+    height: int,
+    width: int,
+    k: int,
+    # outputs
+    out: wp.array[Any],
+):
+    """out[b, y, x] = sigmoid(bias + sum over (c, dy, dx) of weight[c, dy, dx] * pooled[b, c, y + dy - k // 2,
+    x + dx - k // 2]), zero padding: the 2 -> 1 channel k x k convolution of CBAM's spatial attention. pooled flat
+    [B, 2, H, W] of T, weight flat [2, k, k] (k odd) of A, bias 1 item or none, out flat [B, H, W] of T.
+
+    CUDA only: 16 lanes a pixel (launch (B, H, W, 16)), lane (c, j) summing the kernel rows j, j + 8, ... of channel
+    c in A, then the lanes meet by half-warp shuffles (a fixed order). On the H100 cuDNN took 17.1 us for this
+    convolution of [1, 2, 180, 180] and its BatchNorm 13.6 more; a thread a pixel (1,012 warps) took 14.5 us with
+    both folded in (RESULTS.md, 2026-12-21)."""
+    b, y, x, lane = wp.tid()
+    c = lane / 8
+    r = k / 2
+    acc = weight.dtype(0.0)
+    dy = lane - c * 8
+    while dy < k:
+        yy = y + dy - r
+        if yy >= 0 and yy < height:
+            row = ((b * 2 + c) * height + yy) * width
+            taps = (c * k + dy) * k
+            for dx in range(k):
+                xx = x + dx - r
+                if xx >= 0 and xx < width:
+                    acc += load_item(weight, taps + dx) * weight.dtype(load_item(pooled, row + xx))
+        dy += 8
+    total = half_warp_sum(acc)
+    if lane == 0:
+        if bias.shape[0] > 0:
+            total += bias[0]
+        out[(b * height + y) * width + x] = out.dtype(weight.dtype(1.0) / (weight.dtype(1.0) + wp.exp(-total)))
+
+
 # Typed instances, created before any launch (one module build): data dtype T, accumulator dtype A.
 A1, A2, A3 = (lambda t: wp.array[t]), (lambda t: wp.array2d[t]), (lambda t: wp.array3d[t])
 
@@ -421,10 +499,10 @@ def _typed(kernel, data=(), acc=()):
 
 
 CHANNEL_POOL_PARTIALS = _typed(channel_pool_partials, [("x", A2)], [("part_sum", A2), ("part_max", A2)])
-CHANNEL_POOL_COMBINE = _typed(
-    channel_pool_combine, (), [("part_sum", A2), ("part_max", A2), ("out_sum", A2), ("out_max", A2)]
-)
 CHANNEL_POOL_FINISH = _typed(channel_pool_finish, [("avg", A1), ("mx", A1)], [("part_sum", A2), ("part_max", A2)])
+CHANNEL_POOL_FINISH_WARP = _typed(
+    channel_pool_finish_warp, [("avg", A1), ("mx", A1)], [("part_sum", A2), ("part_max", A2)]
+)
 CHANNEL_POOL_BACKWARD = _typed(channel_pool_backward, [("grad_x", A1)], [("grad_avg", A1), ("grad_max", A1)])
 SPATIAL_POOL_PARTIALS = _typed(spatial_pool_partials, [("x", A3)], [("scale", A2), ("part_sum", A3), ("part_max", A3)])
 SPATIAL_POOL_FINISH = _typed(spatial_pool_finish, [("out", A3)], [("part_sum", A3), ("part_max", A3)])
@@ -433,11 +511,16 @@ SPATIAL_SCALE_GRAD_PARTIALS = _typed(spatial_scale_grad_partials, [("x", A1), ("
 APPLY_CHANNEL_GRAD_PARTIALS = _typed(
     apply_channel_grad_partials, [("grad_y", A2), ("x", A2)], [("spatial_scale", A2), ("part", A2)]
 )
-SUM_LANES = _typed(sum_lanes, (), [("part", A2), ("out", A2)])
+SUM_LANES = _typed(sum_lanes, (), [("part", A2), ("out", A1)])
+SUM_LANES_WARP = _typed(sum_lanes_warp, (), [("part", A2), ("out", A1)])
+V4 = lambda t: wp.array[VEC4_TYPES[t]]  # noqa: E731
 CBAM_APPLY_FORWARD = _typed(
-    cbam_apply_forward, [("x", A1), ("out", A1)], [("channel_scale", A1), ("spatial_scale", A1)]
+    cbam_apply_forward, [("x", V4), ("out", V4)], [("channel_scale", A1), ("spatial_scale", V4)]
 )
 APPLY_SPATIAL_GRAD_PARTIALS = _typed(
     apply_spatial_grad_partials, [("grad_y", A3), ("x", A3)], [("channel_scale", A2), ("part", A3)]
 )
 SUM_GROUPS = _typed(sum_groups, (), [("part", A3), ("out", A2)])
+SPATIAL_ATTENTION_FORWARD = _typed(
+    spatial_attention_forward, [("pooled", A1), ("out", A1)], [("weight", A1), ("bias", A1)]
+)

@@ -154,7 +154,61 @@ _WARP_SUM = """
     return v;
 """
 
+# The same over a half warp (lanes 0-15 or 16-31, the inner launch dimension 16), in each of its lanes: only the 16
+# lanes of the half take part, so the launch needs whole halves, not whole warps.
+_HALF_WARP_SUM = """
+#if defined(__CUDA_ARCH__)
+    const unsigned half = 0xffffu << (threadIdx.x & 16);
+    for (int o = 8; o > 0; o >>= 1) v += __shfl_xor_sync(half, v, o);
+#endif
+    return v;
+"""
+
+# The lane (0-31) of a CUDA warp whose (v, arg) wins a max with arg-max over the warp, in every lane: the largest v,
+# a NaN over any number (NaN propagates, as torch.amax), the lower arg among equal values or NaNs; arg < 0 marks an
+# empty lane, which never wins. Args are distinct, so that is a total order and the butterfly agrees in every lane.
+# CUDA only, as warp_sum (the CPU gets lane 0).
+_WARP_BEST_LANE = """
+#if defined(__CUDA_ARCH__)
+    int lane = threadIdx.x & 31;
+    for (int o = 16; o > 0; o >>= 1) {
+        auto w = __shfl_xor_sync(0xffffffff, v, o);
+        int wa = __shfl_xor_sync(0xffffffff, arg, o);
+        int wl = __shfl_xor_sync(0xffffffff, lane, o);
+        bool same = w == v || (w != w && v != v);
+        if (wa >= 0 && (arg < 0 || w > v || (w != w && v == v) || (same && wa < arg))) {
+            v = w;
+            arg = wa;
+            lane = wl;
+        }
+    }
+    return lane;
+#else
+    return 0;
+#endif
+"""
+
+# v of warp lane ``lane``, in every lane (CUDA only: the CPU gets its own v).
+_WARP_READ = """
+#if defined(__CUDA_ARCH__)
+    return __shfl_sync(0xffffffff, v, lane);
+#else
+    return v;
+#endif
+"""
+
 for _t in (wp.float32, wp.float64):
 
     @wp.func_native(_WARP_SUM)
     def warp_sum(v: _t) -> _t: ...
+
+    @wp.func_native(_HALF_WARP_SUM)
+    def half_warp_sum(v: _t) -> _t: ...
+
+    @wp.func_native(_WARP_BEST_LANE)
+    def warp_best_lane(v: _t, arg: wp.int32) -> wp.int32: ...
+
+for _t in (wp.float32, wp.float64, wp.int32):
+
+    @wp.func_native(_WARP_READ)
+    def warp_read(v: _t, lane: wp.int32) -> _t: ...

@@ -69,6 +69,68 @@ def test_max_gradient_goes_to_lowest_index_on_ties(device, passes):
     assert z.grad[0, 30].flatten().nonzero().numel() == 1
 
 
+@pytest.mark.parametrize("shape, k, with_bias", [((1, 2, 1, 1), 3, True), ((2, 2, 9, 11), 7, True),
+                                                 ((1, 2, 5, 40), 3, False), ((3, 2, 20, 2), 5, True)])
+def test_spatial_attention_matches_reference(device, shape, k, with_bias):
+    pooled = rand(shape, device)
+    weight, bias = rand((1, 2, k, k), device, seed=2), rand((1,), device, seed=3) if with_bias else None
+    want = ops.spatial_attention_reference(pooled, weight, bias)
+    torch.testing.assert_close(ops.spatial_attention(pooled, weight, bias), want)
+    for dtype in (torch.float16, torch.bfloat16, torch.float32):  # weights summed in float32
+        got = ops.spatial_attention(pooled.to(dtype), weight.float(), None if bias is None else bias.float())
+        assert got.dtype == dtype
+        torch.testing.assert_close(got.double(), want, rtol=1e-2, atol=1e-2 if dtype != torch.float32 else 1e-5)
+
+
+def test_spatial_attention_gradcheck_and_opcheck(device):
+    pooled = rand((2, 2, 6, 5), device).requires_grad_(True)
+    weight, bias = rand((1, 2, 3, 3), device, seed=2).requires_grad_(True), rand((1,), device, seed=3).requires_grad_(True)
+    assert torch.autograd.gradcheck(ops.spatial_attention, (pooled, weight, bias))
+    assert torch.autograd.gradcheck(ops.spatial_attention, (pooled, weight, None))
+    torch.library.opcheck(torch.ops.attbev.spatial_attention, (pooled, weight, bias))
+    torch.library.opcheck(torch.ops.attbev.spatial_attention, (pooled, weight, None))
+
+
+def test_spatial_attention_bad_input(device):
+    pooled, weight = rand((1, 2, 4, 4), device), rand((1, 2, 3, 3), device)
+    with pytest.raises(ValueError, match=r"pooled must be \[B, 2, H, W\]"):
+        ops.spatial_attention(pooled[:, :1], weight)
+    with pytest.raises(ValueError, match="k odd"):
+        ops.spatial_attention(pooled, rand((1, 2, 4, 4), device))
+    with pytest.raises(ValueError, match="bias must have shape"):
+        ops.spatial_attention(pooled, weight, torch.ones(2, device=device, dtype=pooled.dtype))
+    with pytest.raises(ValueError, match="must be on"):
+        ops.spatial_attention(pooled, weight.to("meta"))
+
+
+def test_cbam_inference_folds_the_spatial_batchnorm(device):
+    """Eval mode: the spatial BatchNorm is folded into ops.spatial_attention's weights, cached under no_grad and
+    rebuilt when a statistic changes in place; the output follows the unfolded reference throughout."""
+    torch.manual_seed(0)
+    module = CBAM(16).to(device).double()
+    bn = module.spatial_bn
+    with torch.no_grad():
+        bn.running_mean.fill_(0.3), bn.running_var.fill_(2.5), bn.weight.fill_(1.5), bn.bias.fill_(-0.2)
+    module.eval()
+    x = rand((2, 16, 7, 9), device)
+    with torch.no_grad():
+        torch.testing.assert_close(module(x), cbam_reference(module, x))
+        cached = module._folded[1][0]
+        module(x)
+        assert module._folded[1][0] is cached  # the same fold again
+        bn.running_var.mul_(3.0)
+        torch.testing.assert_close(module(x), cbam_reference(module, x))
+        assert module._folded[1][0] is not cached
+    xg = x.clone().requires_grad_(True)  # autograd on: folded on the fly, gradients reach the BatchNorm's affine too
+    xr = x.clone().requires_grad_(True)
+    got, want = module(xg), cbam_reference(module, xr)
+    torch.testing.assert_close(got, want)
+    params = [module.spatial.weight, bn.weight, bn.bias, xg]
+    g = torch.randn_like(got)
+    for a, b in zip(torch.autograd.grad(got, params, g), torch.autograd.grad(want, params[:3] + [xr], g)):
+        torch.testing.assert_close(a, b)
+
+
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32])
 def test_low_precision_within_tolerance(device, dtype):
     x = rand((2, 32, 9, 11), device, dtype)

@@ -201,12 +201,13 @@ def test_recorded_launch_rejects_another_dtype():
     from attbev_warp.kernels import cbam as K
     from attbev_warp.ops import _warp
 
-    x, cs, ss, out = torch.ones(8), torch.ones(2), torch.ones(4), torch.empty(8)
-    kernel = K.CBAM_APPLY_FORWARD[_warp.wp_dtype(torch.float32)]
-    _warp.launch(kernel, 8, [x, cs, ss, 2, 4], [out], x)
-    assert torch.equal(out, x)
+    grad_avg, grad_max, out = torch.full((2,), 4.0), torch.zeros(2), torch.empty(8)
+    arg = torch.full((2,), -1, dtype=torch.int32)  # no arg-max: grad_avg / 4 everywhere
+    kernel = K.CHANNEL_POOL_BACKWARD[_warp.wp_dtype(torch.float32)]
+    _warp.launch(kernel, 8, [grad_avg, grad_max, arg, 4], [out], out)
+    assert torch.equal(out, torch.ones(8))
     with pytest.raises(TypeError, match="tensor arguments must be"):
-        _warp.launch(kernel, 8, [x.double(), cs, ss, 2, 4], [out], x)
+        _warp.launch(kernel, 8, [grad_avg.double(), grad_max, arg, 4], [out], out)
 
 
 def test_vector_arguments_must_be_aligned():
@@ -232,22 +233,23 @@ def test_cuda_kernels_load_whole_vectors():
 
     import warp as wp
 
-    from attbev_warp.kernels import frustum, sparse
+    from attbev_warp.kernels import cbam, frustum, sparse
 
     out = {}
-    for module in (sparse, frustum):
+    for module in (sparse, frustum, cbam):
         (path,) = [p for p in wp.compile_aot_module(module, arch=90, use_ptx=True) if str(p).endswith(".ptx")]
         for entry in re.split(r"\.visible \.entry ", path.read_text(errors="replace"))[1:]:
             out[entry.split("(")[0]] = entry
 
     def ops(name):  # every overload of the kernel
         return "".join(v for k, v in out.items() if k.startswith(name + "_"))
-    for name in ("gather_rows", "gather_columns"):
+    for name in ("gather_rows", "gather_columns", "cbam_apply_forward"):
         assert "ld.global.nc.v4" in ops(name) and "st.global.v4" in ops(name), name
     for name in ("gather_conv", "bev_pool_forward", "bev_pool_backward_depth", "bev_pool_backward_feats",
                  "bev_pool_backward_warp"):
         assert "ld.global.nc.v4" in ops(name), name
-    assert "shfl.sync" in ops("bev_pool_backward_warp")  # lanes sum through register shuffles
+    for name in ("bev_pool_backward_warp", "channel_pool_finish_warp", "sum_lanes_warp", "spatial_attention_forward"):
+        assert "shfl.sync" in ops(name), name  # lanes meet through register shuffles
     assert "ld.global.nc.v2" in ops("bev_pool_forward")  # the 8-byte 4-vectors of half types
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections import OrderedDict
 from typing import Sequence
 
@@ -30,7 +31,10 @@ class CBAM(nn.Module):
         spatial_bn: BatchNorm after the spatial conv, whose bias it replaces (the original CBAM has it).
 
     ``forward(x [B, C, H, W]) -> [B, C, H, W]``. Three Warp passes over x (channel pool,
-    spatial pool of x * Mc without materialising it, apply) instead of eager PyTorch's ~7.
+    spatial pool of x * Mc without materialising it, apply) instead of eager PyTorch's ~7. The spatial
+    convolution, its BatchNorm and the sigmoid are one Warp kernel (``ops.spatial_attention``) with the
+    BatchNorm folded into the convolution, except while the BatchNorm trains (batch statistics: torch's
+    convolution and BatchNorm).
     """
 
     def __init__(
@@ -54,19 +58,49 @@ class CBAM(nn.Module):
                                  nn.Linear(hidden, channels, bias=mlp_bias))
         self.spatial = nn.Conv2d(2, 1, spatial_kernel, padding=spatial_kernel // 2, bias=not spatial_bn)
         self.spatial_bn = nn.BatchNorm2d(1) if spatial_bn else nn.Identity()
+        self._folded = None  # (key, (weight, bias)): the spatial BatchNorm folded in, cached for inference
 
     def channel_scale(self, x: Tensor) -> Tensor:
         pooled = ops.channel_pool(x)
         # The pools go through the shared MLP as one batch (one launch per layer, not one per pool).
         logits = self.mlp(torch.cat([getattr(pooled, p) for p in self.pool]))
-        return torch.sigmoid(logits.view(len(self.pool), x.shape[0], -1).sum(0))
+        # one add per extra pool (a reduction kernel took 3.9 us on the H100 for two [1, 256] rows)
+        return torch.sigmoid(functools.reduce(torch.add, logits.view(len(self.pool), x.shape[0], -1).unbind(0)))
+
+    def spatial_scale(self, pooled: Tensor) -> Tensor:
+        """sigmoid(bn(conv(pooled))) of the spatial pool [B, 2, H, W] -> [B, 1, H, W]."""
+        bn = self.spatial_bn
+        if isinstance(bn, nn.BatchNorm2d) and (bn.training or bn.running_var is None):  # batch statistics
+            return torch.sigmoid(bn(self.spatial(pooled)))
+        return ops.spatial_attention(pooled, *self._spatial_weights())
+
+    def _spatial_weights(self) -> tuple[Tensor, Tensor | None]:
+        """The spatial convolution's (weight, bias) with an eval-mode BatchNorm folded in (scale gamma / sqrt(var +
+        eps), shift beta - mean * scale): differentiable with autograd on, cached without it until a parameter or
+        buffer involved changes (its storage or in-place version)."""
+        conv, bn = self.spatial, self.spatial_bn
+        if not isinstance(bn, nn.BatchNorm2d):
+            return conv.weight, conv.bias
+        sources = (conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
+        cache = not torch.is_grad_enabled() and not torch.compiler.is_compiling()
+        key = tuple((t.data_ptr(), t._version) for t in sources if t is not None) if cache else None
+        if cache and self._folded is not None and self._folded[0] == key:
+            return self._folded[1]
+        scale = torch.rsqrt(bn.running_var + bn.eps)
+        shift = -bn.running_mean * scale
+        if bn.affine:
+            scale, shift = scale * bn.weight, shift * bn.weight + bn.bias
+        weight = conv.weight * scale.view(-1, 1, 1, 1)
+        bias = shift if conv.bias is None else conv.bias * scale + shift
+        if cache:
+            self._folded = (key, (weight, bias))
+        return weight, bias
 
     def forward(self, x: Tensor) -> Tensor:
         if x.dim() != 4 or x.shape[1] != self.channels:
             raise ValueError(f"x must be [B, {self.channels}, H, W], got {list(x.shape)}")
         scale = self.channel_scale(x)
-        spatial = torch.sigmoid(self.spatial_bn(self.spatial(ops.spatial_pool(x, scale))))
-        return ops.cbam_apply(x, scale, spatial)
+        return ops.cbam_apply(x, scale, self.spatial_scale(ops.spatial_pool(x, scale)))
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}, reduction={self.reduction}, spatial_kernel={self.spatial_kernel}, pool={self.pool}"

@@ -21,6 +21,8 @@ from attbev_warp.ops.cbam import (
     cbam_apply_reference,
     channel_pool,
     channel_pool_reference,
+    spatial_attention,
+    spatial_attention_reference,
     spatial_pool,
     spatial_pool_reference,
 )
@@ -53,6 +55,8 @@ __all__ = [
     "frustum_geometry_reference",
     "points_to_depth",
     "points_to_depth_reference",
+    "spatial_attention",
+    "spatial_attention_reference",
     "spatial_pool",
     "spatial_pool_reference",
     "HardVoxels",

@@ -115,6 +115,23 @@ def aligned(t: torch.Tensor, nbytes: int) -> bool:
             and all(s * t.element_size() % nbytes == 0 for s in t.stride()[:-1]))
 
 
+def flat(t: torch.Tensor) -> torch.Tensor:
+    """A 1-D view of t's storage in memory order (t is dense in some dimension order)."""
+    return t.as_strided((t.numel(),), (1,))
+
+
+def vec4_rows(t: torch.Tensor, width: int) -> torch.Tensor:
+    """Dense t holding rows of ``width`` values in memory order (channels-last feats, cell-major gradients, a map's
+    pixel rows) as [rows * ceil(width / 4), 4]: in place when width % 4 == 0 and the vectors are aligned, else a copy
+    (rows zero-padded to a multiple of 4: the kernels read 4 values per load)."""
+    rows = flat(t).view(-1, width)
+    if width % 4:
+        rows = torch.nn.functional.pad(rows, (0, -width % 4))
+    rows = rows.view(-1, 4)
+    # one 8- or 16-byte access per vector (kernels/common.py load_vector) needs them aligned: copy a view that is not
+    return rows if aligned(rows, min(rows.shape[1] * rows.element_size(), 16)) else rows.clone()
+
+
 def array(t: torch.Tensor, dtype=None) -> wp.array:
     """``t`` as a full ``wp.array`` (needed by ``wp.utils`` routines)."""
     return wp.from_torch(t, dtype=dtype, requires_grad=False)

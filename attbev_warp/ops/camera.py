@@ -516,23 +516,6 @@ def _bev_out_shape(feats: Tensor, bev_shape: List[int]) -> tuple[int, int, int, 
     return b, gz * feats.shape[2], gx, gy
 
 
-def _flat(t: Tensor) -> Tensor:
-    """A 1-D view of t's storage in memory order (t is dense in some dimension order)."""
-    return t.as_strided((t.numel(),), (1,))
-
-
-def _vec4_rows(t: Tensor, channels: int) -> Tensor:
-    """Dense t holding rows of ``channels`` values in memory order (channels-last feats, cell-major gradients) as
-    [rows * ceil(C / 4), 4]: in place when C % 4 == 0 and the vectors are aligned, else a copy (rows zero-padded
-    to a multiple of 4: the kernels read 4 channels per load)."""
-    rows = _flat(t).view(-1, channels)
-    if channels % 4:
-        rows = torch.nn.functional.pad(rows, (0, -channels % 4))
-    rows = rows.view(-1, 4)
-    # one 8- or 16-byte access per vector (kernels/common.py load_vector) needs them aligned: copy a view that is not
-    return rows if _warp.aligned(rows, min(rows.shape[1] * rows.element_size(), 16)) else rows.clone()
-
-
 def _staged(depth: Tensor, c: int, out_inner: int, chunk: int) -> bool:
     """Whether the forward takes kernels/frustum.py's bev_pool_forward_staged rather than bev_pool_forward: CUDA,
     half types or float32, cell-major rows of whole 4-vectors, blocks of at most 1,024 threads, chunks of at most
@@ -555,7 +538,7 @@ def _bev_pool_op(
     # a complete schedule writes every cell (zeros where no point lands); otherwise those cells keep the fill
     out = (depth.new_empty if pool_complete else depth.new_zeros)(_bev_out_shape(feats, bev_shape))
     partial = depth.new_empty((pool_slots, c), dtype=_checks.accumulator_dtype(depth.dtype))
-    rows = _vec4_rows(feats, c)  # held until the launch is queued (a descriptor does not keep its tensor alive)
+    rows = _warp.vec4_rows(feats, c)  # held until the launch is queued (a descriptor does not keep its tensor alive)
     wt = _warp.wp_dtype(depth.dtype)
     chunks, c4 = chunk_start.shape[0], -(-c // 4)
     schedule_args = [ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest]
@@ -563,12 +546,12 @@ def _bev_pool_op(
         per_block = K.STAGED_CHUNKS * c4
         _warp.launch(
             K.BEV_POOL_FORWARD_STAGED[wt], -(-chunks // K.STAGED_CHUNKS) * per_block,
-            [_flat(depth), _warp.arg(rows, 1), *schedule_args, chunks, c4],
+            [_warp.flat(depth), _warp.arg(rows, 1), *schedule_args, chunks, c4],
             [_warp.arg(out.view(-1, 4), 1), _warp.arg(partial.view(-1, 4), 1)], depth, block_dim=per_block,
         )
     else:
         _warp.launch(K.BEV_POOL_FORWARD[wt], (chunks, c4),
-                     [_flat(depth), _warp.arg(rows, 1), *schedule_args, c, out_inner], [out.view(-1), partial.view(-1)],
+                     [_warp.flat(depth), _warp.arg(rows, 1), *schedule_args, c, out_inner], [out.view(-1), partial.view(-1)],
                      depth)
     _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
                  [partial.view(-1), run_slot, run_slots, run_dest, c, out_inner], [out.view(-1)], depth)
@@ -591,7 +574,7 @@ def _bev_pool_backward_op(
     if out_inner != 1:  # [B, Z*C, X, Y] -> cell-major [B, Z, X, Y, C]: the kernels' reads coalesce
         b, _, gx, gy = grad_out.shape
         grad_out = grad_out.reshape(b, -1, c, gx, gy).permute(0, 1, 3, 4, 2)
-    grad_rows, feat_rows = _vec4_rows(grad_out.contiguous(), c), _vec4_rows(feats, c)  # held until launched
+    grad_rows, feat_rows = _warp.vec4_rows(grad_out.contiguous(), c), _warp.vec4_rows(feats, c)  # held until launched
     grad_depth = torch.zeros_like(depth)  # frustum points outside the grid get no gradient
     grad_feats = torch.empty_like(feats)  # same (channels-last) storage as feats; every pixel is written
     pixel_groups = pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths
@@ -599,21 +582,21 @@ def _bev_pool_backward_op(
     if depth.device.type == "cuda" and c <= 128:  # a warp per pixel, a lane per 4 channels (warp shuffles)
         _warp.launch(
             K.BEV_POOL_BACKWARD_WARP[wt], (pixel_starts.shape[0], 32),
-            [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), _flat(depth), *pixel_groups, c],
-            [_flat(grad_depth), _flat(grad_feats)], depth,
+            [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), _warp.flat(depth), *pixel_groups, c],
+            [_warp.flat(grad_depth), _warp.flat(grad_feats)], depth,
         )
         return grad_depth, grad_feats
     width = depth.shape[2]  # D: a pixel has at most one point per depth bin
     _warp.launch(
         K.BEV_POOL_BACKWARD_DEPTH[wt], (pixel_starts.shape[0], width),
         [_warp.arg(grad_rows, 1), _warp.arg(feat_rows, 1), *pixel_groups, c, width, *depth.shape[3:]],
-        [_flat(grad_depth)], depth,
+        [_warp.flat(grad_depth)], depth,
     )
     _warp.launch(
         K.BEV_POOL_BACKWARD_FEATS[wt], (pixel_starts.shape[0], -(-c // 4)),
-        [_warp.arg(grad_rows, 1), _flat(depth), pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths, c,
+        [_warp.arg(grad_rows, 1), _warp.flat(depth), pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths, c,
          *depth.shape[3:]],
-        [_flat(grad_feats)], depth,
+        [_warp.flat(grad_feats)], depth,
     )
     return grad_depth, grad_feats
 

@@ -1,4 +1,4 @@
-"""CBAM attention pools as fused Warp ops: channel_pool, spatial_pool, cbam_apply (differentiable).
+"""CBAM attention pools as fused Warp ops: channel_pool, spatial_pool, spatial_attention, cbam_apply (differentiable).
 
 Every op reads ``x [B, C, H, W]`` in its own dtype (float16/bfloat16 are read as they
 are and accumulated in float32; results come back in x's dtype; a non-contiguous or
@@ -20,7 +20,6 @@ from attbev_warp.ops import _checks, _mode, _warp
 
 THREADS = 1 << 18  # threads a first reduction pass aims for (an H100 keeps 270k resident)
 MAX_LANES = 1024  # partials per row in the first pass of an H*W reduction
-FINISH_LANES = 32  # partials per row left for the last pass (first combined down to this many)
 MAX_GROUPS = 32  # channel groups per pixel in the first pass of a reduction over C
 
 
@@ -45,7 +44,7 @@ def _check_scale(name: str, t, shape: tuple[int, ...], x: Tensor) -> None:
 
 def _lanes(rows: int, n: int) -> int:
     """Partials per row for a reduction of rows x n: enough threads in total, at most n per row."""
-    return max(1, min(n, MAX_LANES, max(FINISH_LANES, THREADS // max(rows, 1))))
+    return max(1, min(n, MAX_LANES, max(32, THREADS // max(rows, 1))))
 
 
 def _groups(batch: int, channels: int, pixels: int) -> tuple[int, int]:
@@ -55,16 +54,14 @@ def _groups(batch: int, channels: int, pixels: int) -> tuple[int, int]:
 
 
 def _sum_rows(part: Tensor, like: Tensor) -> Tensor:
-    """[R, L] lane partials -> [R] (two passes when L > FINISH_LANES), in lane order."""
+    """[R, L] lane partials -> [R], in lane order: by a warp a row on CUDA, a thread a row on the CPU."""
     wt = _warp.wp_dtype(like.dtype)
-    rows, lanes = part.shape
-    if lanes > FINISH_LANES:
-        fewer = part.new_empty((rows, FINISH_LANES))
-        _warp.launch(K.SUM_LANES[wt], (rows, FINISH_LANES), [part], [fewer], like)
-        part = fewer
-    out = part.new_empty((rows, 1))
-    _warp.launch(K.SUM_LANES[wt], (rows, 1), [part], [out], like)
-    return out.view(rows)
+    out = part.new_empty(part.shape[0])
+    if like.is_cuda:
+        _warp.launch(K.SUM_LANES_WARP[wt], (part.shape[0], 32), [part], [out], like)
+    else:
+        _warp.launch(K.SUM_LANES[wt], part.shape[0], [part], [out], like)
+    return out
 
 
 # --- channel_pool -------------------------------------------------------------------------
@@ -97,11 +94,11 @@ def _channel_pool_op(x: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     wt = _warp.wp_dtype(x.dtype)
     part = partials(lanes)
     _warp.launch(K.CHANNEL_POOL_PARTIALS[wt], (rows, lanes), [x.view(rows, hw), lanes], list(part), x)
-    if lanes > FINISH_LANES:
-        fewer = partials(FINISH_LANES)
-        _warp.launch(K.CHANNEL_POOL_COMBINE[wt], (rows, FINISH_LANES), list(part), list(fewer), x)
-        part = fewer
-    _warp.launch(K.CHANNEL_POOL_FINISH[wt], rows, [*part, hw], [avg.view(-1), mx.view(-1), arg.view(-1)], x)
+    results = [avg.view(-1), mx.view(-1), arg.view(-1)]
+    if x.is_cuda:  # a warp a row
+        _warp.launch(K.CHANNEL_POOL_FINISH_WARP[wt], (rows, 32), [*part, hw], results, x)
+    else:
+        _warp.launch(K.CHANNEL_POOL_FINISH[wt], rows, [*part, hw], results, x)
     return avg, mx, arg
 
 
@@ -249,6 +246,80 @@ def spatial_pool_reference(x: Tensor, channel_scale: Optional[Tensor] = None) ->
     return torch.cat([y.mean(dim=1, keepdim=True), y.amax(dim=1, keepdim=True)], dim=1)
 
 
+# --- spatial_attention --------------------------------------------------------------------
+
+
+def spatial_attention(pooled: Tensor, weight: Tensor, bias: Optional[Tensor] = None) -> Tensor:
+    """``sigmoid(conv2d(pooled, weight, bias, padding=k // 2))``: CBAM's spatial attention map in one pass.
+
+    pooled: [B, 2, H, W] (:func:`spatial_pool`'s mean and max); weight: [1, 2, k, k] with k odd; bias: [1] or
+    None. Returns [B, 1, H, W] in pooled's dtype; summed in float32 for half pooled (float64 for float64), in a
+    fixed order (a Warp kernel on CUDA, torch's convolution on the CPU). Fold an eval-mode BatchNorm that follows
+    the convolution into weight and bias first (:class:`attbev_warp.nn.CBAM` does). Differentiable in all three
+    (the backward is torch's convolution gradients)."""
+    if _mode.reference():
+        return spatial_attention_reference(pooled, weight, bias)
+    _checks.tensor("pooled", pooled, ndim=4, dtypes=_checks.FLOAT_DTYPES)
+    if pooled.shape[1] != 2 or 0 in pooled.shape[2:]:
+        raise ValueError(f"pooled must be [B, 2, H, W] with H, W >= 1, got shape {list(pooled.shape)}")
+    _checks.tensor("weight", weight, ndim=4, dtypes=_checks.FLOAT_DTYPES, device=pooled.device)
+    k = weight.shape[-1]
+    if tuple(weight.shape[:3]) != (1, 2, k) or k % 2 == 0:
+        raise ValueError(f"weight must be [1, 2, k, k] with k odd, got shape {list(weight.shape)}")
+    if bias is not None:
+        _checks.tensor("bias", bias, dtypes=_checks.FLOAT_DTYPES, device=pooled.device)
+        if tuple(bias.shape) != (1,):
+            raise ValueError(f"bias must have shape [1], got {list(bias.shape)}")
+    acc = _checks.accumulator_dtype(pooled.dtype)
+    return _mode.call(_spatial_attention_op, pooled.contiguous(), weight.to(acc).contiguous(),
+                      None if bias is None else bias.to(acc).contiguous())
+
+
+@_mode.custom_op("attbev::spatial_attention")
+def _spatial_attention_op(pooled: Tensor, weight: Tensor, bias: Optional[Tensor]) -> Tensor:
+    # The kernel is CUDA's (half-warp shuffles). On the CPU torch's convolution, multithreaded, ran 11x faster than a
+    # Warp thread a pixel on the 2-core CI machine.
+    if not pooled.is_cuda:
+        return spatial_attention_reference(pooled.to(weight.dtype), weight, bias).to(pooled.dtype)
+    b, _, h, w = pooled.shape
+    out = pooled.new_empty((b, 1, h, w))
+    biases = weight.new_empty(0) if bias is None else bias
+    _warp.launch(K.SPATIAL_ATTENTION_FORWARD[_warp.wp_dtype(pooled.dtype)], (b, h, w, 16),
+                 [pooled.view(-1), weight.view(-1), biases, h, w, weight.shape[-1]], [out.view(-1)], pooled)
+    return out
+
+
+@_spatial_attention_op.register_fake
+def _(pooled, weight, bias):
+    b, _, h, w = pooled.shape
+    return pooled.new_empty((b, 1, h, w))
+
+
+def _spatial_attention_setup(ctx, inputs, output):
+    ctx.has_bias = inputs[2] is not None
+    ctx.save_for_backward(inputs[0], inputs[1], output)
+
+
+def _spatial_attention_backward(ctx, grad_out):
+    pooled, weight, out = ctx.saved_tensors
+    s = out.to(weight.dtype)
+    grad = grad_out.to(weight.dtype) * s * (1 - s)  # through the sigmoid, in the accumulator dtype
+    pad = weight.shape[-1] // 2
+    grad_pooled = torch.nn.grad.conv2d_input(pooled.shape, weight, grad, padding=pad).to(pooled.dtype)
+    grad_weight = torch.nn.grad.conv2d_weight(pooled.to(weight.dtype), weight.shape, grad, padding=pad)
+    return grad_pooled, grad_weight, grad.sum().view(1) if ctx.has_bias else None
+
+
+_mode.register_autograd(_spatial_attention_op, _spatial_attention_backward, _spatial_attention_setup)
+
+
+def spatial_attention_reference(pooled: Tensor, weight: Tensor, bias: Optional[Tensor] = None) -> Tensor:
+    """``torch.sigmoid(F.conv2d(pooled, weight, bias, padding=k // 2))``. For tests and benchmarks."""
+    return torch.sigmoid(torch.nn.functional.conv2d(pooled, weight.to(pooled.dtype),
+                                                    None if bias is None else bias.to(pooled.dtype),
+                                                    padding=weight.shape[-1] // 2))
+
+
 # --- cbam_apply ---------------------------------------------------------------------------
 
 
@@ -269,23 +340,23 @@ def cbam_apply(x: Tensor, channel_scale: Tensor, spatial_scale: Tensor) -> Tenso
     return _mode.call(_cbam_apply_op, x.contiguous(), cs, ss)
 
 
-def _apply(source: Tensor, channel_scale: Tensor, spatial_scale: Tensor, out: Tensor) -> None:
-    """out = source * channel_scale * spatial_scale, flat over [B, C, HW] (forward, and the x-gradient)."""
+def _apply(source: Tensor, channel_scale: Tensor, spatial_scale: Tensor) -> Tensor:
+    """source * channel_scale * spatial_scale, 4 pixels a thread (the forward, and the x-gradient): rows of H*W
+    pixels padded to a multiple of 4 by a copy when they are not one (then the result is copied out of the padding)."""
     b, c, h, w = source.shape
-    _warp.launch(
-        K.CBAM_APPLY_FORWARD[_warp.wp_dtype(source.dtype)],
-        source.numel(),
-        [source.view(-1), channel_scale.view(-1), spatial_scale.view(-1), c, h * w],
-        [out.view(-1)],
-        source,
-    )
+    hw = h * w
+    rows, scales = _warp.vec4_rows(source, hw), _warp.vec4_rows(spatial_scale, hw)  # held until launched
+    quads = -(-hw // 4)
+    out = torch.empty_like(rows)
+    _warp.launch(K.CBAM_APPLY_FORWARD[_warp.wp_dtype(source.dtype)], (b * c, quads),
+                 [_warp.arg(rows, 1), channel_scale.view(-1), _warp.arg(scales, 1), c, quads], [_warp.arg(out, 1)],
+                 source)
+    return out.view(b, c, h, w) if hw % 4 == 0 else out.view(b, c, -1)[..., :hw].contiguous().view(b, c, h, w)
 
 
 @_mode.custom_op("attbev::cbam_apply")
 def _cbam_apply_op(x: Tensor, channel_scale: Tensor, spatial_scale: Tensor) -> Tensor:
-    out = torch.empty_like(x)
-    _apply(x, channel_scale, spatial_scale, out)
-    return out
+    return _apply(x, channel_scale, spatial_scale)
 
 
 @_cbam_apply_op.register_fake
@@ -300,17 +371,16 @@ def _cbam_apply_backward_op(
     b, c, h, w = x.shape
     hw = h * w
     g = grad_y.to(x.dtype).contiguous()
-    grad_x = torch.empty_like(x)
     grad_cs = torch.zeros_like(channel_scale)
     grad_ss = torch.zeros_like(spatial_scale)
     if x.numel() == 0:
-        return grad_x, grad_cs, grad_ss
+        return torch.empty_like(x), grad_cs, grad_ss
     wt = _warp.wp_dtype(x.dtype)
     lanes = _lanes(b * c, hw)
     groups, size = _groups(b, c, hw)
     part = channel_scale.new_empty((b * c, lanes))
     spatial_part = channel_scale.new_empty((b, groups, hw))
-    _apply(g, channel_scale, spatial_scale, grad_x)
+    grad_x = _apply(g, channel_scale, spatial_scale)
     _warp.launch(K.APPLY_CHANNEL_GRAD_PARTIALS[wt], (b * c, lanes), [g.view(b * c, hw), x.view(b * c, hw),
                  spatial_scale.view(b, hw), c, lanes], [part], x)
     grad_cs = _sum_rows(part, x).view(b, c)

@@ -159,16 +159,20 @@ def channel_pool_backward(
     grad_max: wp.array[Any],
     arg: wp.array[wp.int32],
     count: int,
+    quads: int,
     # outputs
     grad_x: wp.array[Any],
 ):
-    """Flat over [rows, count]: grad_avg / count everywhere, plus grad_max at the row's arg-max (grads in A)."""
-    i = wp.tid()
-    r = i / count
-    g = grad_avg[r] / grad_avg.dtype(count)
-    if i - r * count == arg[r]:
-        g += grad_max[r]
-    grad_x[i] = grad_x.dtype(g)
+    """grad_x [rows * quads] 4-vectors of T (a row's count pixels, padded to quads * 4), 4 pixels a thread:
+    grad_avg / count everywhere, plus grad_max at the row's arg-max (grads in A). A thread a pixel (a division each)
+    took 46.1 us for [1, 256, 180, 180] on the H100 (RESULTS.md, 2026-12-21)."""
+    r, q = wp.tid()
+    v = grad_avg[r] / grad_avg.dtype(count)
+    g = wp.vector(v, v, v, v)
+    k = arg[r] - 4 * q
+    if k >= 0 and k < 4:
+        g[k] = g[k] + grad_max[r]
+    store_vector(grad_x, r * quads + q, grad_x.dtype(g))
 
 
 @wp.kernel
@@ -253,22 +257,28 @@ def pool_weight(
 def spatial_pool_backward_x(
     grad_out: wp.array[Any],
     scale: wp.array[Any],
-    arg: wp.array[wp.int32],
+    arg: wp.array[Any],
     channels: int,
-    pixels: int,
+    quads: int,
     # outputs
     grad_x: wp.array[Any],
 ):
-    """Flat over [B, C, HW]: d out / d x = (grad_mean / C + grad_max at the arg-max channel) * scale[b, c]."""
-    i = wp.tid()
-    row = i / pixels
-    p = i - row * pixels
+    """d out / d x = (grad_mean / C + grad_max at the arg-max channel) * scale[b, c], 4 pixels a thread: grad_out
+    [B * 2 * quads] and grad_x [B * C * quads] 4-vectors of T, arg [B * quads] 4-vectors of int32 (rows of H*W
+    pixels padded to quads * 4), scale flat [B * C] of A, or no items (1). A thread a pixel (two divisions each) took
+    61.5 us for [1, 256, 180, 180] on the H100 (RESULTS.md, 2026-12-21)."""
+    row, q = wp.tid()
     b = row / channels
     c = row - b * channels
-    g = pool_weight(grad_out, arg, b, c, p, channels, pixels, scale)
+    g = wp.vector(load_vector(grad_out, 2 * b * quads + q), dtype=scale.dtype) / scale.dtype(channels)
+    top = wp.vector(load_vector(grad_out, (2 * b + 1) * quads + q), dtype=scale.dtype)
+    hit = load_vector(arg, b * quads + q)
+    for k in range(4):
+        if hit[k] == c:
+            g[k] = g[k] + top[k]
     if scale.shape[0] > 0:
         g = g * scale[row]
-    grad_x[i] = grad_x.dtype(g)
+    store_vector(grad_x, row * quads + q, grad_x.dtype(g))
 
 
 @wp.kernel
@@ -488,6 +498,7 @@ def spatial_attention_forward(
 
 # Typed instances, created before any launch (one module build): data dtype T, accumulator dtype A.
 A1, A2, A3 = (lambda t: wp.array[t]), (lambda t: wp.array2d[t]), (lambda t: wp.array3d[t])
+V4 = lambda t: wp.array[VEC4_TYPES[t]]  # noqa: E731  (4-vectors of t)
 
 
 def _typed(kernel, data=(), acc=()):
@@ -503,17 +514,19 @@ CHANNEL_POOL_FINISH = _typed(channel_pool_finish, [("avg", A1), ("mx", A1)], [("
 CHANNEL_POOL_FINISH_WARP = _typed(
     channel_pool_finish_warp, [("avg", A1), ("mx", A1)], [("part_sum", A2), ("part_max", A2)]
 )
-CHANNEL_POOL_BACKWARD = _typed(channel_pool_backward, [("grad_x", A1)], [("grad_avg", A1), ("grad_max", A1)])
+CHANNEL_POOL_BACKWARD = _typed(channel_pool_backward, [("grad_x", V4)], [("grad_avg", A1), ("grad_max", A1)])
 SPATIAL_POOL_PARTIALS = _typed(spatial_pool_partials, [("x", A3)], [("scale", A2), ("part_sum", A3), ("part_max", A3)])
 SPATIAL_POOL_FINISH = _typed(spatial_pool_finish, [("out", A3)], [("part_sum", A3), ("part_max", A3)])
-SPATIAL_POOL_BACKWARD_X = _typed(spatial_pool_backward_x, [("grad_out", A1), ("grad_x", A1)], [("scale", A1)])
+SPATIAL_POOL_BACKWARD_X = {
+    t: wp.overload(spatial_pool_backward_x, {"grad_out": V4(t), "scale": A1(a), "arg": V4(wp.int32), "grad_x": V4(t)})
+    for t, a in DATA_ACCUMULATOR_TYPES
+}
 SPATIAL_SCALE_GRAD_PARTIALS = _typed(spatial_scale_grad_partials, [("x", A1), ("grad_out", A1)], [("part", A2)])
 APPLY_CHANNEL_GRAD_PARTIALS = _typed(
     apply_channel_grad_partials, [("grad_y", A2), ("x", A2)], [("spatial_scale", A2), ("part", A2)]
 )
 SUM_LANES = _typed(sum_lanes, (), [("part", A2), ("out", A1)])
 SUM_LANES_WARP = _typed(sum_lanes_warp, (), [("part", A2), ("out", A1)])
-V4 = lambda t: wp.array[VEC4_TYPES[t]]  # noqa: E731
 CBAM_APPLY_FORWARD = _typed(
     cbam_apply_forward, [("x", V4), ("out", V4)], [("channel_scale", A1), ("spatial_scale", V4)]
 )

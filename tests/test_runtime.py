@@ -201,13 +201,12 @@ def test_recorded_launch_rejects_another_dtype():
     from attbev_warp.kernels import cbam as K
     from attbev_warp.ops import _warp
 
-    grad_avg, grad_max, out = torch.full((2,), 4.0), torch.zeros(2), torch.empty(8)
-    arg = torch.full((2,), -1, dtype=torch.int32)  # no arg-max: grad_avg / 4 everywhere
-    kernel = K.CHANNEL_POOL_BACKWARD[_warp.wp_dtype(torch.float32)]
-    _warp.launch(kernel, 8, [grad_avg, grad_max, arg, 4], [out], out)
-    assert torch.equal(out, torch.ones(8))
+    part, out = torch.ones(2, 4), torch.empty(2)
+    kernel = K.SUM_LANES[_warp.wp_dtype(torch.float32)]  # out[r] = sum of part[r]
+    _warp.launch(kernel, 2, [part], [out], out)
+    assert torch.equal(out, torch.full((2,), 4.0))
     with pytest.raises(TypeError, match="tensor arguments must be"):
-        _warp.launch(kernel, 8, [grad_avg.double(), grad_max, arg, 4], [out], out)
+        _warp.launch(kernel, 2, [part.double()], [out], out)
 
 
 def test_vector_arguments_must_be_aligned():
@@ -243,8 +242,9 @@ def test_cuda_kernels_load_whole_vectors():
 
     def ops(name):  # every overload of the kernel
         return "".join(v for k, v in out.items() if k.startswith(name + "_"))
-    for name in ("gather_rows", "gather_columns", "cbam_apply_forward"):
+    for name in ("gather_rows", "gather_columns", "cbam_apply_forward", "spatial_pool_backward_x"):
         assert "ld.global.nc.v4" in ops(name) and "st.global.v4" in ops(name), name
+    assert "st.global.v4" in ops("channel_pool_backward")
     for name in ("gather_conv", "bev_pool_forward", "bev_pool_backward_depth", "bev_pool_backward_feats",
                  "bev_pool_backward_warp"):
         assert "ld.global.nc.v4" in ops(name), name

@@ -10,7 +10,7 @@ max, as in ``torch.amax``).
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional, Tuple
+from typing import NamedTuple, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
@@ -64,6 +64,18 @@ def _sum_rows(part: Tensor, like: Tensor) -> Tensor:
     return out
 
 
+def _quads(hw: int) -> int:
+    """4-pixel vectors a row of hw pixels takes (the kernels that move 4 pixels a thread)."""
+    return -(-hw // 4)
+
+
+def _from_rows(rows: Tensor, shape: Sequence[int]) -> Tensor:
+    """[B * C * quads, 4] rows of 4-pixel vectors -> [B, C, H, W]: a view when H*W % 4 == 0, else a copy out of
+    the padding."""
+    b, c, h, w = shape
+    return rows.view(b, c, h, w) if h * w % 4 == 0 else rows.view(b, c, -1)[..., :h * w].contiguous().view(b, c, h, w)
+
+
 # --- channel_pool -------------------------------------------------------------------------
 
 
@@ -111,16 +123,17 @@ def _(x):
 @_mode.custom_op("attbev::channel_pool_backward")
 def _channel_pool_backward_op(grad_avg: Tensor, grad_max: Tensor, arg: Tensor, hw: int) -> Tensor:
     b, c = arg.shape
-    grad_x = grad_avg.new_empty((b, c, hw))
+    quads = _quads(hw)
+    rows = grad_avg.new_empty((b * c * quads, 4))
     acc = _checks.accumulator_dtype(grad_avg.dtype)
     _warp.launch(
         K.CHANNEL_POOL_BACKWARD[_warp.wp_dtype(grad_avg.dtype)],
-        b * c * hw,
-        [grad_avg.to(acc).contiguous().view(-1), grad_max.to(acc).contiguous().view(-1), arg.view(-1), hw],
-        [grad_x.view(-1)],
+        (b * c, quads),
+        [grad_avg.to(acc).contiguous().view(-1), grad_max.to(acc).contiguous().view(-1), arg.view(-1), hw, quads],
+        [_warp.arg(rows, 1)],
         grad_avg,
     )
-    return grad_x
+    return _from_rows(rows, (b, c, 1, hw)).view(b, c, hw)
 
 
 @_channel_pool_backward_op.register_fake
@@ -205,10 +218,14 @@ def _spatial_pool_backward_op(
     hw = h * w
     g = grad_out.to(x.dtype).contiguous().view(-1)
     scale = _no_scale(x) if channel_scale is None else channel_scale
-    grad_x = torch.empty_like(x)
     grad_scale = torch.empty((0 if channel_scale is None else b, c), dtype=_checks.accumulator_dtype(x.dtype), device=x.device)
     wt = _warp.wp_dtype(x.dtype)
-    _warp.launch(K.SPATIAL_POOL_BACKWARD_X[wt], x.numel(), [g, scale.view(-1), arg.view(-1), c, hw], [grad_x.view(-1)], x)
+    quads = _quads(hw)
+    g_rows, arg_rows = _warp.vec4_rows(g, hw), _warp.vec4_rows(arg, hw)  # held until launched
+    rows = x.new_empty((b * c * quads, 4))
+    _warp.launch(K.SPATIAL_POOL_BACKWARD_X[wt], (b * c, quads),
+                 [_warp.arg(g_rows, 1), scale.view(-1), _warp.arg(arg_rows, 1), c, quads], [_warp.arg(rows, 1)], x)
+    grad_x = _from_rows(rows, x.shape)
     if channel_scale is not None and x.numel():
         lanes = _lanes(b * c, hw)
         part = torch.empty((b * c, lanes), dtype=_checks.accumulator_dtype(x.dtype), device=x.device)
@@ -346,12 +363,12 @@ def _apply(source: Tensor, channel_scale: Tensor, spatial_scale: Tensor) -> Tens
     b, c, h, w = source.shape
     hw = h * w
     rows, scales = _warp.vec4_rows(source, hw), _warp.vec4_rows(spatial_scale, hw)  # held until launched
-    quads = -(-hw // 4)
+    quads = _quads(hw)
     out = torch.empty_like(rows)
     _warp.launch(K.CBAM_APPLY_FORWARD[_warp.wp_dtype(source.dtype)], (b * c, quads),
                  [_warp.arg(rows, 1), channel_scale.view(-1), _warp.arg(scales, 1), c, quads], [_warp.arg(out, 1)],
                  source)
-    return out.view(b, c, h, w) if hw % 4 == 0 else out.view(b, c, -1)[..., :hw].contiguous().view(b, c, h, w)
+    return _from_rows(out, source.shape)
 
 
 @_mode.custom_op("attbev::cbam_apply")

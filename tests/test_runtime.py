@@ -209,6 +209,31 @@ def test_recorded_launch_rejects_another_dtype():
         _warp.launch(kernel, 2, [part.double()], [out], out)
 
 
+def test_recorded_launch_sets_what_changed():
+    """A recorded launch re-sets only the arguments and dimensions that differ from its last launch (arg() shares
+    one descriptor per pointer, shape, strides and dtype): new values behind the same descriptor, another pointer,
+    another dimension and another scalar all take effect."""
+    from attbev_warp.kernels import cbam as K
+    from attbev_warp.ops import _warp
+
+    x, out = torch.arange(8.0).view(2, 4), torch.zeros(2)
+    lanes = K.SUM_LANES[_warp.wp_dtype(torch.float32)]  # out[r] = sum of x[r]
+    _warp.launch(lanes, 2, [x], [out], out)
+    assert out.tolist() == [6.0, 22.0]
+    assert _warp.arg(x) is _warp.arg(x) and _warp.arg(x[1:]) is not _warp.arg(x)
+    x.add_(1.0)  # same storage: the same descriptor reads the new values
+    _warp.launch(lanes, 2, [x], [out], out)
+    assert out.tolist() == [10.0, 26.0]
+    _warp.launch(lanes, 1, [x[1:]], [out], out)  # another pointer and dimension
+    assert out.tolist() == [26.0, 26.0]
+    grad_avg, grad_max, arg = torch.full((1,), 4.0), torch.zeros(1), torch.full((1,), -1, dtype=torch.int32)
+    rows = torch.zeros(1, 4)
+    backward = K.CHANNEL_POOL_BACKWARD[_warp.wp_dtype(torch.float32)]  # rows = grad_avg / count (no arg-max)
+    for count in (4, 2):
+        _warp.launch(backward, (1, 1), [grad_avg, grad_max, arg, count, 1], [_warp.arg(rows, 1)], rows)
+        assert rows.flatten().tolist() == [4.0 / count] * 4
+
+
 def test_vector_arguments_must_be_aligned():
     """8- and 16-byte vectors are moved with one access on CUDA (kernels/common.py): a misaligned one is refused."""
     from attbev_warp.ops import _warp

@@ -83,6 +83,10 @@ def wp_dtype(dtype: torch.dtype):
     return _WP_DTYPES[dtype]
 
 
+_descriptors: dict = {}  # (pointer, shape, strides, dtype, inner) -> descriptor: a pure function of the key
+_MAX_DESCRIPTORS = 4096
+
+
 def arg(t: torch.Tensor, inner: int = 0) -> array_t:
     """``t`` as a kernel argument descriptor; its last ``inner`` dims (contiguous) form
     the element (e.g. 2 for a ``wp.mat33`` array from a [..., 3, 3] tensor).
@@ -91,8 +95,22 @@ def arg(t: torch.Tensor, inner: int = 0) -> array_t:
     third of its host time: a pointer, the shape and torch's strides in bytes (at
     most 4 dims remain). The descriptor does not keep ``t`` alive; the op holds its
     tensors until its launches are queued, and torch's allocator orders any reuse on
-    the same stream.
+    the same stream. A descriptor depends only on the pointer, shape, strides, dtype and
+    ``inner``, so it is built once per such key and shared (not to be modified): a plan's
+    tensors, and the buffers torch's allocator hands out again, cost a dict lookup (2-core
+    CPU: ~1 us against 4.2 us to build one, 6.8 with a vector element), and :func:`launch`
+    skips re-setting an argument that is the same descriptor as last time.
     """
+    key = (t.data_ptr(), t.shape, t.stride(), t.dtype, inner)
+    d = _descriptors.get(key)
+    if d is None:
+        if len(_descriptors) >= _MAX_DESCRIPTORS:
+            _descriptors.clear()
+        d = _descriptors[key] = _describe(t, inner)
+    return d
+
+
+def _describe(t: torch.Tensor, inner: int) -> array_t:
     half_vec4 = inner == 1 and t.dtype in (torch.float16, torch.bfloat16) and t.shape[-1] == 4  # 8-byte vectors
     if inner and t.dtype not in (torch.float32, torch.float64, torch.int32) and not half_vec4:
         raise TypeError(f"a [..., {', '.join(['n'] * inner)}] vector/matrix argument must be float32, float64 or int32 "
@@ -146,8 +164,9 @@ def launch(kernel, dim, inputs, outputs, like: torch.Tensor, block_dim: int = 25
 
     The first launch of a kernel on a device goes through ``wp.launch`` (which
     checks every argument's type) and is recorded; later ones only swap the
-    arguments and launch dimensions of that record (2-core CPU: 12.5 us against 15.0 us for ``wp.launch`` with the same
-    descriptors, 4 arrays). Arrays go in as descriptors, unconverted, so a later
+    arguments and launch dimensions of that record that differ from its last launch
+    (2-core CPU: 12.5 us against 15.0 us for ``wp.launch`` with the same descriptors, 4 arrays,
+    before the unchanged ones were skipped). Arrays go in as descriptors, unconverted, so a later
     call must pass the tensor dtypes of the first: a different one raises
     TypeError (read as the recorded dtype, it would be garbage or misaligned).
     """
@@ -163,18 +182,21 @@ def launch(kernel, dim, inputs, outputs, like: torch.Tensor, block_dim: int = 25
     if entry is None:
         cmd = wp.launch(kernel, dim=dim, inputs=args[: len(inputs)], outputs=args[len(inputs) :], device=dev,
                         block_dim=block_dim, record_cmd=True)
-        cache[key] = (cmd, dtypes)
+        cache[key] = [cmd, dtypes, dim, args]
     else:
-        cmd, recorded = entry
+        cmd, recorded, last_dim, last = entry
         if dtypes != recorded:
             raise TypeError(f"kernel {kernel.key}: tensor arguments must be {[str(d) for d in recorded]}, got "
                             f"{[str(d) for d in dtypes]}")
-        cmd.set_dim(dim)
+        if dim != last_dim:
+            cmd.set_dim(dim)
         for i, a in enumerate(args):
             if isinstance(a, ctypes.Structure):
-                cmd.set_param_at_index_from_ctype(i, a)
-            else:
+                if a is not last[i]:  # arg() shares one descriptor per (pointer, shape, strides, dtype)
+                    cmd.set_param_at_index_from_ctype(i, a)
+            elif type(a) is not type(last[i]) or a != last[i]:
                 cmd.set_param_at_index(i, a)
+        entry[2:] = dim, args
     cmd.launch(_torch_stream(like))
 
 

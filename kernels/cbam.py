@@ -121,6 +121,7 @@ def channel_pool_finish(
     mx: wp.array[Any],
     arg: wp.array[wp.int32],
 ):
+    """A thread a row combines all its lane partials in order (the CPU's finish: its kernels run serially)."""
     r = wp.tid()
     acc, best, best_arg = combine_lanes(part_sum, part_max, part_arg, r, 0, 1)
     avg[r] = avg.dtype(acc / part_sum.dtype(count))

@@ -190,13 +190,15 @@ def launch(kernel, dim, inputs, outputs, like: torch.Tensor, block_dim: int = 25
                             f"{[str(d) for d in dtypes]}")
         if dim != last_dim:
             cmd.set_dim(dim)
-        for i, a in enumerate(args):
+            entry[2] = dim
+        for i, a in enumerate(args):  # last[i] follows each set, so a failed call leaves the record consistent
             if isinstance(a, ctypes.Structure):
                 if a is not last[i]:  # arg() shares one descriptor per (pointer, shape, strides, dtype)
                     cmd.set_param_at_index_from_ctype(i, a)
+                    last[i] = a
             elif type(a) is not type(last[i]) or a != last[i]:
                 cmd.set_param_at_index(i, a)
-        entry[2:] = dim, args
+                last[i] = a
     cmd.launch(_torch_stream(like))
 
 

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from attbev_warp import ops
+from attbev_warp.nn.layers import fold_batchnorm, versions
 
 POOLS = ("avg", "max")
 
@@ -75,26 +76,20 @@ class CBAM(nn.Module):
         return ops.spatial_attention(pooled, *self._spatial_weights())
 
     def _spatial_weights(self) -> tuple[Tensor, Tensor | None]:
-        """The spatial convolution's (weight, bias) with an eval-mode BatchNorm folded in (scale gamma / sqrt(var +
-        eps), shift beta - mean * scale): differentiable with autograd on, cached without it until a parameter or
-        buffer involved changes (its storage or in-place version)."""
+        """The spatial convolution's (weight, bias) with an eval-mode BatchNorm folded in (``fold_batchnorm``):
+        differentiable with autograd on, cached without it until a parameter or buffer involved changes (its storage
+        or in-place version)."""
         conv, bn = self.spatial, self.spatial_bn
         if not isinstance(bn, nn.BatchNorm2d):
             return conv.weight, conv.bias
-        sources = (conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
         cache = not torch.is_grad_enabled() and not torch.compiler.is_compiling()
-        key = tuple((t.data_ptr(), t._version) for t in sources if t is not None) if cache else None
+        key = versions((conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)) if cache else None
         if cache and self._folded is not None and self._folded[0] == key:
             return self._folded[1]
-        scale = torch.rsqrt(bn.running_var + bn.eps)
-        shift = -bn.running_mean * scale
-        if bn.affine:
-            scale, shift = scale * bn.weight, shift * bn.weight + bn.bias
-        weight = conv.weight * scale.view(-1, 1, 1, 1)
-        bias = shift if conv.bias is None else conv.bias * scale + shift
+        folded = fold_batchnorm(conv.weight, conv.bias, bn)
         if cache:
-            self._folded = (key, (weight, bias))
-        return weight, bias
+            self._folded = (key, folded)
+        return folded
 
     def forward(self, x: Tensor) -> Tensor:
         if x.dim() != 4 or x.shape[1] != self.channels:

@@ -25,6 +25,7 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
+from attbev_warp.nn.layers import fold_batchnorm, versions
 from attbev_warp.ops import sparse as sparse_ops
 
 BACKENDS = ("attbev", "spconv")
@@ -164,15 +165,14 @@ class _SparseConv(nn.Module):
         autograd. The weight is a view of a contiguous [K, Cin, Cout] tensor, the layout sparse_conv reads in
         place. Cached until a parameter or buffer involved changes (its storage or in-place version)."""
         sources = (self.weight, self.bias) + ((bn.weight, bn.bias, bn.running_mean, bn.running_var) if bn else ())
-        key = (dtype, bn is not None, tuple((t.data_ptr(), t._version) for t in sources if t is not None))
+        key = (dtype, bn is not None, versions(sources))
         if self._inference is not None and self._inference[0] == key:
             return self._inference[1]
         w = self.weight.detach().reshape(self.out_channels, -1, self.in_channels).double()
         b = None if self.bias is None else self.bias.detach().double()
         if bn is not None:
-            scale = bn.weight.detach().double() * torch.rsqrt(bn.running_var.double() + bn.eps)
-            shift = bn.bias.detach().double() - bn.running_mean.double() * scale
-            w, b = w * scale[:, None, None], shift if b is None else b * scale + shift
+            with torch.no_grad():
+                w, b = fold_batchnorm(w, b, bn, torch.float64)
         w = w.to(dtype).permute(1, 2, 0).contiguous().permute(2, 0, 1)
         self._inference = (key, (w, None if b is None else b.to(dtype)))
         return self._inference[1]

@@ -349,6 +349,21 @@ def apply_channel_grad_partials(
     part[row, lane] = acc
 
 
+@wp.func
+def lane_sum(part: wp.array2d[Any], r: int, lane: int, step: int):
+    """Sum of the partials part[r, lane], [r, lane + step], ... in lane order."""
+    n = part.shape[1]
+    acc = part.dtype(0.0)
+    i = lane
+    while i + 3 * step < n:
+        acc = acc + part[r, i] + part[r, i + step] + part[r, i + 2 * step] + part[r, i + 3 * step]
+        i += UNROLL * step
+    while i < n:
+        acc += part[r, i]
+        i += step
+    return acc
+
+
 @wp.kernel
 def sum_lanes(
     part: wp.array2d[Any],
@@ -357,16 +372,7 @@ def sum_lanes(
 ):
     """out[r] = the sum of row r's lane partials in lane order (one thread a row: the CPU's finish)."""
     r = wp.tid()
-    n = part.shape[1]
-    acc = out.dtype(0.0)
-    i = int(0)
-    while i + 3 < n:
-        acc = acc + part[r, i] + part[r, i + 1] + part[r, i + 2] + part[r, i + 3]
-        i += UNROLL
-    while i < n:
-        acc += part[r, i]
-        i += 1
-    out[r] = acc
+    out[r] = lane_sum(part, r, 0, 1)
 
 
 @wp.kernel
@@ -378,16 +384,7 @@ def sum_lanes_warp(
     """out[r] = the sum of row r's lane partials by a CUDA warp a row (launch (rows, 32)): lane l adds partials l,
     l + 32, ... in order, then the lanes meet by shuffles (a fixed order)."""
     r, lane = wp.tid()
-    n = part.shape[1]
-    acc = out.dtype(0.0)
-    i = lane
-    while i + 96 < n:
-        acc = acc + part[r, i] + part[r, i + 32] + part[r, i + 64] + part[r, i + 96]
-        i += UNROLL * 32
-    while i < n:
-        acc += part[r, i]
-        i += 32
-    total = warp_sum(acc)
+    total = warp_sum(lane_sum(part, r, lane, 32))
     if lane == 0:
         out[r] = total
 

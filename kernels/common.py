@@ -144,25 +144,23 @@ for _t in (wp.int32, wp.int64, wp.float16, wp.bfloat16, wp.float32, wp.float64):
     def load_item(a: wp.array2d[_t], i: int, j: int) -> _t: ...  # noqa: F811
 
 
-# The sum over the 32 lanes of a CUDA warp, in every lane (register shuffles, no shared memory). CUDA only: a CPU
-# launch runs its threads one after another, there is no warp to sum over (v comes back as it is); the kernels that
-# call it are launched on CUDA devices only, with a warp's lanes as the launch's inner dimension of 32.
-_WARP_SUM = """
+def _lane_sum(lanes: int, mask: str) -> str:
+    """The sum over ``lanes`` neighbouring lanes of a CUDA warp (the shuffle ``mask`` names them), in each of them:
+    register shuffles, no shared memory. CUDA only: a CPU launch runs its threads one after another, there is no
+    warp to sum over (v comes back as it is); the kernels that call it are launched on CUDA devices only, with the
+    lanes as the launch's inner dimension."""
+    return f"""
 #if defined(__CUDA_ARCH__)
-    for (int o = 16; o > 0; o >>= 1) v += __shfl_xor_sync(0xffffffff, v, o);
+    for (int o = {lanes // 2}; o > 0; o >>= 1) v += __shfl_xor_sync({mask}, v, o);
 #endif
     return v;
 """
 
-# The same over a half warp (lanes 0-15 or 16-31, the inner launch dimension 16), in each of its lanes: only the 16
-# lanes of the half take part, so the launch needs whole halves, not whole warps.
-_HALF_WARP_SUM = """
-#if defined(__CUDA_ARCH__)
-    const unsigned half = 0xffffu << (threadIdx.x & 16);
-    for (int o = 8; o > 0; o >>= 1) v += __shfl_xor_sync(half, v, o);
-#endif
-    return v;
-"""
+
+_WARP_SUM = _lane_sum(32, "0xffffffff")  # a whole warp: the launch needs whole warps
+# a half warp (lanes 0-15 or 16-31, the inner launch dimension 16): only its 16 lanes take part, so the launch needs
+# whole halves, not whole warps
+_HALF_WARP_SUM = _lane_sum(16, "0xffffu << (threadIdx.x & 16)")
 
 # The lane (0-31) of a CUDA warp whose (v, arg) wins a max with arg-max over the warp, in every lane: the largest v,
 # a NaN over any number (NaN propagates, as torch.amax), the lower arg among equal values or NaNs; arg < 0 marks an

@@ -339,6 +339,163 @@ def lay_empty_chunks(
         chunk_dest[j] = t
 
 
+# --- segments: the kept points of one frustum line (the rows of one camera, depth bin and feature column) that
+# reach one cell, a run of consecutive rows. The CUDA forward sums them a column at a time (bev_pool_segments).
+
+
+@wp.func
+def line_of(t: int, depth_bins: int, columns: int) -> int:
+    """The line (cam * columns + u) * depth_bins + d (lines in column order: a column's lines are consecutive, by
+    depth bin) of thread t = (cam * depth_bins + d) * columns + u (frustum order: neighbouring threads read
+    neighbouring columns)."""
+    u = t % columns
+    cam_bin = t / columns
+    return ((cam_bin / depth_bins) * columns + u) * depth_bins + cam_bin % depth_bins
+
+
+@wp.func
+def line_base(t: int, rows: int, columns: int) -> int:
+    """Frustum index of row 0 of thread t's line (see line_of) in a [cams, D, rows, columns] frustum."""
+    return (t / columns) * rows * columns + t % columns
+
+
+@wp.kernel
+def line_runs(
+    cell: wp.array[wp.int32],
+    depth_bins: int,
+    rows: int,
+    columns: int,
+    # outputs
+    counts: wp.array[wp.int32],
+):
+    """Each line's segments: its runs of consecutive rows in one cell (cell: each frustum point's, or DROPPED; a
+    dropped row ends a run). A thread per line, in frustum order (see line_of)."""
+    t = wp.tid()
+    base = line_base(t, rows, columns)
+    n = int(0)
+    prev = int(DROPPED)
+    for v in range(rows):
+        c = cell[base + v * columns]
+        if c != DROPPED and c != prev:
+            n += 1
+        prev = c
+    counts[line_of(t, depth_bins, columns)] = n
+
+
+@wp.kernel
+def lay_line_runs(
+    cell: wp.array[wp.int32],
+    line_end: wp.array[wp.int32],
+    depth_bins: int,
+    rows: int,
+    columns: int,
+    # outputs
+    segments: wp.array[wp.vec4i],
+    order_keys: wp.array[wp.int32],
+    order_ids: wp.array[wp.int32],
+):
+    """Each line's segments after those of the lines before it (line_end: the inclusive scan of line_runs' counts)
+    as (depth bin, first row, end row, cell), with the sort pairs that order a column's segments by row span:
+    (column * 2 * rows + first + end, own index)."""
+    t = wp.tid()
+    base = line_base(t, rows, columns)
+    line = line_of(t, depth_bins, columns)
+    d = line % depth_bins
+    s = int(0)
+    if line > 0:
+        s = line_end[line - 1]
+    first = int(0)
+    for v in range(rows):
+        c = cell[base + v * columns]
+        if v == rows - 1 or cell[base + (v + 1) * columns] != c:  # the run of row v ends here
+            if c != DROPPED:
+                segments[s] = wp.vec4i(d, first, v + 1, c)
+                order_keys[s] = (line / depth_bins) * 2 * rows + first + v + 1
+                order_ids[s] = s
+                s += 1
+            first = v + 1
+
+
+@wp.kernel
+def order_segments(
+    line_segments: wp.array[wp.vec4i],
+    order_ids: wp.array[wp.int32],
+    # outputs
+    segments: wp.array[wp.vec4i],
+    cell_keys: wp.array[wp.int32],
+    cell_ids: wp.array[wp.int32],
+):
+    """Segment t of the final order is line segment order_ids[t] (each column's by row span, so a warp's 32 segments
+    span few rows: 60% of the rows it walks are its segments' on the real rig, 45% in line order), its cell out as
+    the cell sort's pair (cell, t)."""
+    t = wp.tid()
+    v = line_segments[order_ids[t]]
+    segments[t] = wp.vec4i(v[0], v[1], v[2], 0)
+    cell_keys[t] = v[3]
+    cell_ids[t] = t
+
+
+@wp.kernel
+def cell_segment_flags(
+    sorted_cells: wp.array[wp.int32],
+    count: int,
+    # outputs
+    shared: wp.array[wp.int32],
+    firsts: wp.array[wp.int32],
+):
+    """In the segments sorted by cell: whether a segment's cell has others (it then sums into a slot), and whether
+    it is the first of such a cell."""
+    r = wp.tid()
+    c = sorted_cells[r]
+    first = r == 0 or sorted_cells[r - 1] != c
+    last = r == count - 1 or sorted_cells[r + 1] != c
+    s = 1
+    if first and last:
+        s = 0
+    f = 0
+    if first and s == 1:
+        f = 1
+    shared[r] = s
+    firsts[r] = f
+
+
+@wp.kernel
+def lay_segment_slots(
+    sorted_cells: wp.array[wp.int32],
+    sorted_ids: wp.array[wp.int32],
+    shared: wp.array[wp.int32],
+    slot_end: wp.array[wp.int32],
+    firsts: wp.array[wp.int32],
+    first_end: wp.array[wp.int32],
+    count: int,
+    # outputs
+    segments: wp.array[wp.vec4i],
+    finish_slot: wp.array[wp.int32],
+    finish_slots: wp.array[wp.int32],
+    finish_cell: wp.array[wp.int32],
+):
+    """Each segment's destination: its cell, or -1 - slot where its cell has several (slots numbered in cell order,
+    a cell's in segment order; slot_end / first_end: inclusive scans of cell_segment_flags' flags); the first of
+    such a cell writes the cell's (first slot, slots, cell)."""
+    r = wp.tid()
+    c = sorted_cells[r]
+    dest = c
+    if shared[r] == 1:
+        slot = slot_end[r] - 1
+        dest = -1 - slot
+        if firsts[r] == 1:
+            n = int(1)
+            while r + n < count and sorted_cells[r + n] == c:
+                n += 1
+            e = first_end[r] - 1
+            finish_slot[e] = slot
+            finish_slots[e] = n
+            finish_cell[e] = c
+    s = sorted_ids[r]
+    v = segments[s]
+    segments[s] = wp.vec4i(v[0], v[1], v[2], dest)
+
+
 @wp.func
 def split_offset(index: int, inner: int, channels: int) -> int:
     """Flat offset of channel 0 of item index in a [outer, channels, inner] layout."""
@@ -423,126 +580,179 @@ def bev_pool_forward(
     store_chunk(acc, chunk_dest[j], g * 4, channels, out_inner, out, partial)
 
 
-# bev_pool's CUDA forward for half types and float32 with cell-major rows of whole 4-vectors (BEVFusion's case) when
-# no chunk holds more than STAGED_POINTS points (the plan's default chunk): the cell-chunk sum with each chunk's
-# (feature row, depth) pairs staged in shared memory first. A chunk's c4 threads load its points' two ranks and depth
-# values together (coalesced rank loads, all of the chunk's depth gathers in flight at once), one barrier, then each
-# sums its 4 channels reading the pairs there (a broadcast), so per point a warp issues one global load (its feature
-# vectors) where bev_pool_forward issues four, two of them behind the others. Same sums in the same order as
-# bev_pool_forward. On the H100 (bench/RESULTS.md, 2026-12-21) the op's forward ran 81.4 us against the loop's 85.7
-# with channels-first feats, 74.0 against 77.6 channels-last, 65.0 against 74.2 in float16; a version that staged
-# longer chunks in rounds of STAGED_POINTS (a barrier vote a round: 46 registers against 34) ran 91.4, so longer
-# chunks take bev_pool_forward. Shared memory and barriers have no CPU form: CUDA only, STAGED_CHUNKS chunks a block
-# (blocks of STAGED_CHUNKS * c4 threads, the launch a whole number of blocks).
-STAGED_CHUNKS = 8
-STAGED_POINTS = 64
-# the data types summed in float32 (the snippet's accumulator and partial rows)
-STAGED_TYPES = tuple(t for t, a in DATA_ACCUMULATOR_TYPES if a is wp.float32)
+# bev_pool's CUDA forward for half types and float32 with cell-major rows of whole 4-vectors (BEVFusion's case), over
+# the plan's segments (see line_runs): a block per feature column (camera, u) stages the column's [fH, C] features in
+# shared memory, read once, in whatever strides feats has (so channels-first feats need no transpose). A warp takes
+# 32 of the column's segments at a time and stages their depth values by row, [fH][32], 0 off each segment's rows.
+# Each lane then sums 4 segments x 20 channels (80 accumulators) over the warp's rows: per row one 4-segment load and
+# 5 4-channel loads from shared memory feed 80 FMAs (the loop kernels spend a global load of 4 channels on 4). The
+# FMAs of a segment's own rows only: a non-finite feature reaches only the cells of its pixel. A segment of a cell
+# no other segment reaches is its cell's row, else a float32 slot that sum_chunk_partials adds up in segment order
+# (deterministic); each block also zero-fills a share of the empty cells. C > 80 sums in passes of 80 channels.
+# On the real rig (121,193 segments of 1,602,672 points) on an H200 this kernel took 44.8-49.9 us and the slots'
+# sum 7.6-9.0, the op's forward 58.8 us with channels-first feats where the staged chunk loop it replaced took
+# 77.4 (bench/RESULTS.md, 2026-12-21, thirty-first session). CUDA only (shared memory, barriers, shuffles): a block
+# of SEGMENT_WARPS warps per column, the launch a whole number of blocks.
+SEGMENT_WARPS = 4
+SEGMENT_BLOCKS_PER_SM = 4  # the registers a thread may take: 65,536 / (4 * 128) = 128 (139 uncapped, NVRTC sm_90)
+SEGMENT_ROWS = 32  # feature rows (fH) at most
+SEGMENT_TILE = 6144  # floats of a column's features (fH * C) at most: 24 KB of shared memory, 16 KB more for depth
+# the data types summed in float32 (the snippet's accumulators and slots)
+SEGMENT_TYPES = tuple(t for t, a in DATA_ACCUMULATOR_TYPES if a is wp.float32)
 
-_STAGED_FORWARD = """
+_SEGMENT_FORWARD = """
 #if defined(__CUDA_ARCH__)
     using T = decltype(wp::add(*depth.data, *depth.data));
-    using V = decltype(wp::add(*feats.data, *feats.data));  // 4 channels of T: 16 or 8 bytes
-    constexpr int CHUNKS = @CHUNKS@, POINTS = @POINTS@;
-    __shared__ int2 staged[CHUNKS * POINTS];  // per chunk of the block: (feature row offset, depth bits)
-    const int lc = threadIdx.x / c4, g = threadIdx.x - lc * c4;
-    const int j = blockIdx.x * (blockDim.x / c4) + lc;
-    int2* mine = staged + lc * POINTS;
+    using V = decltype(wp::add(*out.data, *out.data));  // 4 channels of T
+    constexpr int WARPS = @WARPS@, ROWS = @ROWS@, TILE = @TILE@, PASS = 5;  // a lane's 4-vectors a pass
+    __shared__ __align__(16) float tile[TILE];            // the column's features [rows, C]
+    __shared__ __align__(16) float weights[WARPS][ROWS][32];  // a warp's 32 segments' depth values by row
 @VECTOR_ACCESS@
-    auto load_float4 = [&](const auto* p) {  // one 16- / 8-byte read-only load, widened to float
-        const auto v = vector_load(p);
-        return make_float4(static_cast<float>(v.c[0]), static_cast<float>(v.c[1]), static_cast<float>(v.c[2]),
-                           static_cast<float>(v.c[3]));
+    struct Whole { static constexpr bool guarded() { return false; } };  // a pass of whole 4 * PASS 4-vectors
+    struct Partial { static constexpr bool guarded() { return true; } };
+    auto fma4 = [](float4& acc, float a, const float4& f) {
+        acc.x = fmaf(a, f.x, acc.x); acc.y = fmaf(a, f.y, acc.y); acc.z = fmaf(a, f.z, acc.z); acc.w = fmaf(a, f.w, acc.w);
     };
-    auto store_sum = [&](int dest, const float4& acc) {  // to the cell's row of out (as T) or slot -1 - dest
-        if (dest >= 0) {
-            V r;
-            r.c[0] = T(acc.x); r.c[1] = T(acc.y); r.c[2] = T(acc.z); r.c[3] = T(acc.w);
-            // a streaming (evict-first) store: the BEV is written once and not read here, so its 41 MB need not
-            // push the feature rows and depth values out of L2 (0.3-0.8 us less on the H100, RESULTS 2026-12-21)
-            vector_store(out.data + dest * c4 + g, r, true);
-        } else {
-            vector_store(partial.data + (-1 - dest) * c4 + g, wp::vec4(acc.x, acc.y, acc.z, acc.w));
+    const int col = tid / (WARPS * 32), lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+    const int cam = col / columns, u = col - cam * columns, c = c4 * 4;
+    const long long fbase = static_cast<long long>(cam) * feat_strides.c[0] + static_cast<long long>(u) * feat_strides.c[3];
+#pragma unroll 4
+    for (int i = threadIdx.x; i < rows * c; i += WARPS * 32) {  // unrolled: 4 loads in flight, not 1
+        const int v = i / c, ch = i - v * c;
+        tile[i] = static_cast<float>(feats.data[fbase + static_cast<long long>(ch) * feat_strides.c[1] +
+                                                static_cast<long long>(v) * feat_strides.c[2]]);
+    }
+    {  // this block's share of the empty cells: zeros
+        const int blocks = columns_total, e0 = static_cast<long long>(empties) * col / blocks,
+                  e1 = static_cast<long long>(empties) * (col + 1) / blocks;
+        V zero;
+        for (int k = 0; k < 4; ++k) zero.c[k] = T(0.f);
+        for (int i = e0 * c4 + threadIdx.x; i < e1 * c4; i += WARPS * 32) {
+            const int e = i / c4;
+            vector_store(out.data + static_cast<long long>(empty_cells.data[e]) * c4 + (i - e * c4), zero, true);
         }
-    };
-    auto depth_bits = [&](int q) {  // float32 depth through the read-only cache
-        if constexpr (sizeof(T) == 4) {
-            return __float_as_int(__ldg(reinterpret_cast<const float*>(depth.data) + q));
-        } else {
-            return __float_as_int(static_cast<float>(depth.data[q]));
+    }
+    __syncthreads();  // the block's only barrier
+    const int first = col ? column_ends.data[col - 1] : 0, last = column_ends.data[col];
+    const int t = lane >> 2, g = lane & 3;
+    const T* depth_column = depth.data + static_cast<long long>(cam) * depth_bins * rows * columns + u;
+    for (int k0 = first + warp * 32; k0 < last; k0 += WARPS * 32) {
+        wp::vec_t<4, int> s(0, rows, 0, 0);  // (depth bin, first row, end row, destination); none past the end
+        if (k0 + lane < last) s = segments.data[k0 + lane];
+        const T* rowp = depth_column + static_cast<long long>(s.c[0]) * rows * columns;
+#pragma unroll 8
+        for (int v = 0; v < rows; ++v) {  // unrolled: 8 depth loads in flight
+            weights[warp][v][lane] = (v >= s.c[1] && v < s.c[2]) ? static_cast<float>(rowp[v * columns]) : 0.f;
         }
-    };
-    auto add = [](float4& acc, int2 e, float4 f) {
-        const float d = __int_as_float(e.y);
-        acc.x += d * f.x; acc.y += d * f.y; acc.z += d * f.z; acc.w += d * f.w;
-    };
-    int k = 0, n = 0;  // n <= POINTS (the op's condition)
-    if (j < chunks) {
-        k = __ldg(chunk_start.data + j);
-        n = __ldg(chunk_length.data + j);
-    }
-    float4 acc = make_float4(0.f, 0.f, 0.f, 0.f);
-    for (int i = g; i < n; i += c4) {
-        const int q = k + i;
-        mine[i] = make_int2(__ldg(ranks_feat.data + q) * c4, depth_bits(__ldg(ranks_depth.data + q)));
-    }
-    __syncthreads();  // the block's only barrier: threads past the last chunk return after it
-    if (j >= chunks) return;
-    int i = 0;
-    for (; i + 8 <= n; i += 8) {  // 8 feature loads in flight
-        int2 e[8];
-        float4 f[8];
+        const int lo = __reduce_min_sync(~0u, s.c[1]), hi = __reduce_max_sync(~0u, s.c[2]);
+        int l[4], h[4], dest[4];
 #pragma unroll
-        for (int p = 0; p < 8; ++p) e[p] = mine[i + p];
+        for (int i = 0; i < 4; ++i) {
+            l[i] = __shfl_sync(~0u, s.c[1], t * 4 + i);
+            h[i] = __shfl_sync(~0u, s.c[2], t * 4 + i);
+            dest[i] = __shfl_sync(~0u, s.c[3], t * 4 + i);
+        }
+        __syncwarp();
+        // one pass of 4 * PASS 4-vectors of channels from q0; the guarded pass takes the last, partial one
+        auto sum_pass = [&](const int q0, auto pass) {
+            constexpr bool GUARD = decltype(pass)::guarded();
+            float4 acc[4][PASS];
 #pragma unroll
-        for (int p = 0; p < 8; ++p) f[p] = load_float4(feats.data + (e[p].x + g));
+            for (int i = 0; i < 4; ++i)
 #pragma unroll
-        for (int p = 0; p < 8; ++p) add(acc, e[p], f[p]);
+                for (int j = 0; j < PASS; ++j) acc[i][j] = make_float4(0.f, 0.f, 0.f, 0.f);
+            for (int v = lo; v < hi; ++v) {
+                const float4 a = *reinterpret_cast<const float4*>(&weights[warp][v][t * 4]);
+                const bool p0 = v >= l[0] && v < h[0], p1 = v >= l[1] && v < h[1], p2 = v >= l[2] && v < h[2],
+                           p3 = v >= l[3] && v < h[3];
+                const float4* f_row = reinterpret_cast<const float4*>(tile + v * c);
+#pragma unroll
+                for (int j = 0; j < PASS; ++j) {
+                    const int q = q0 + g + 4 * j;
+                    if (!GUARD || q < c4) {
+                        const float4 f = f_row[q];
+                        if (p0) fma4(acc[0][j], a.x, f);
+                        if (p1) fma4(acc[1][j], a.y, f);
+                        if (p2) fma4(acc[2][j], a.z, f);
+                        if (p3) fma4(acc[3][j], a.w, f);
+                    }
+                }
+            }
+#pragma unroll
+            for (int i = 0; i < 4; ++i) {
+                if (k0 + t * 4 + i >= last) continue;
+#pragma unroll
+                for (int j = 0; j < PASS; ++j) {
+                    const int q = q0 + g + 4 * j;
+                    if (GUARD && q >= c4) continue;
+                    const float4 r = acc[i][j];
+                    if (dest[i] >= 0) {  // the cell's row, streamed (written once, not read here)
+                        V o;
+                        o.c[0] = T(r.x); o.c[1] = T(r.y); o.c[2] = T(r.z); o.c[3] = T(r.w);
+                        vector_store(out.data + static_cast<long long>(dest[i]) * c4 + q, o, true);
+                    } else {
+                        vector_store(partial.data + static_cast<long long>(-1 - dest[i]) * c4 + q,
+                                     wp::vec4(r.x, r.y, r.z, r.w));
+                    }
+                }
+            }
+        };
+        int q0 = 0;
+        for (; q0 + 4 * PASS <= c4; q0 += 4 * PASS) sum_pass(q0, Whole{});
+        if (q0 < c4) sum_pass(q0, Partial{});
+        __syncwarp();  // the next segments' depth values overwrite these
     }
-    for (; i < n; ++i) add(acc, mine[i], load_float4(feats.data + (mine[i].x + g)));
-    store_sum(__ldg(chunk_dest.data + j), acc);
 #endif
-""".replace("@CHUNKS@", str(STAGED_CHUNKS)).replace("@POINTS@", str(STAGED_POINTS)).replace(
-    "@VECTOR_ACCESS@", VECTOR_ACCESS)
+""".replace("@WARPS@", str(SEGMENT_WARPS)).replace("@ROWS@", str(SEGMENT_ROWS)).replace(
+    "@TILE@", str(SEGMENT_TILE)).replace("@VECTOR_ACCESS@", VECTOR_ACCESS)
 
-for _t in STAGED_TYPES:
+for _t in SEGMENT_TYPES:
 
-    @wp.func_native(_STAGED_FORWARD)
-    def staged_chunk_sums(
+    @wp.func_native(_SEGMENT_FORWARD)
+    def segment_sums(
+        tid: int,
         depth: wp.array[_t],
-        feats: wp.array[VEC4_TYPES[_t]],
-        ranks_depth: wp.array[wp.int32],
-        ranks_feat: wp.array[wp.int32],
-        chunk_start: wp.array[wp.int32],
-        chunk_length: wp.array[wp.int32],
-        chunk_dest: wp.array[wp.int32],
-        chunks: int,
+        feats: wp.array[_t],
+        feat_strides: wp.vec4i,
+        depth_bins: int,
+        rows: int,
+        columns: int,
+        columns_total: int,
         c4: int,
+        column_ends: wp.array[wp.int32],
+        segments: wp.array[wp.vec4i],
+        empty_cells: wp.array[wp.int32],
+        empties: int,
         out: wp.array[VEC4_TYPES[_t]],
         partial: wp.array[wp.vec4f],
     ): ...
 
 
-@wp.kernel
-def bev_pool_forward_staged(
+@wp.kernel(launch_bounds=(SEGMENT_WARPS * 32, SEGMENT_BLOCKS_PER_SM))
+def bev_pool_segments(
     depth: wp.array[Any],
     feats: wp.array[Any],
-    ranks_depth: wp.array[wp.int32],
-    ranks_feat: wp.array[wp.int32],
-    chunk_start: wp.array[wp.int32],
-    chunk_length: wp.array[wp.int32],
-    chunk_dest: wp.array[wp.int32],
-    chunks: int,
+    feat_strides: wp.vec4i,
+    depth_bins: int,
+    rows: int,
+    columns: int,
+    columns_total: int,
     c4: int,
+    column_ends: wp.array[wp.int32],
+    segments: wp.array[wp.vec4i],
+    empty_cells: wp.array[wp.int32],
+    empties: int,
     # outputs
     out: wp.array[Any],
     partial: wp.array[wp.vec4f],
 ):
-    """bev_pool_forward's sums for chunks of at most STAGED_POINTS points and cell-major rows of c4 4-vectors of
-    dtype T (out [cells * c4], partial [slots * c4] float32); feats [pixels * c4] 4-vectors of T. CUDA only: blocks
-    of STAGED_CHUNKS * c4 threads, thread (chunk j, group g) as above, the launch a whole number of blocks."""
-    staged_chunk_sums(depth, feats, ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest, chunks, c4, out,
-                      partial)
+    """The segment sums (see above) of depth [cams, D, rows, columns] and feats (element (cam, c, v, u) at
+    cam * feat_strides[0] + c * feat_strides[1] + v * feat_strides[2] + u * feat_strides[3]) of dtype T, into out
+    (cell-major rows of c4 4-vectors of T) and partial (slot rows of c4 float32 4-vectors): a block of
+    SEGMENT_WARPS * 32 threads per column of columns_total (column ends: the inclusive ends of each column's
+    segments), which also zero-fills its share of the empties empty_cells."""
+    segment_sums(wp.tid(), depth, feats, feat_strides, depth_bins, rows, columns, columns_total, c4, column_ends,
+                 segments, empty_cells, empties, out, partial)
 
 
 # feats [planes, C, P] (channels-first) copied to [planes, P, C] (channels-last, what the pools read): a block of
@@ -607,6 +817,26 @@ def sum_chunk_partials(
     for s in range(first, first + run_slots[r]):
         acc += load_item(partial, s * channels + c)
     out[split_offset(run_dest[r], inner, channels) + c * inner] = out.dtype(acc)
+
+
+@wp.kernel
+def sum_slot_rows(
+    partial: wp.array[wp.vec4f],
+    finish_slot: wp.array[wp.int32],
+    finish_slots: wp.array[wp.int32],
+    finish_cell: wp.array[wp.int32],
+    c4: int,
+    # outputs
+    out: wp.array[Any],
+):
+    """The segment forward's cells of several segments: 4 channels of a cell's slots (rows of c4 float32 4-vectors)
+    summed in slot order into its cell-major row of out (c4 * 4 channels of T a row)."""
+    e, g = wp.tid()
+    first = finish_slot[e]
+    acc = wp.vec4f()
+    for k in range(first, first + finish_slots[e]):
+        acc += load_vector(partial, k * c4 + g)
+    store_four(out, (finish_cell[e] * c4 + g) * 4, wp.vector(acc, dtype=out.dtype))
 
 
 @wp.func
@@ -872,10 +1102,10 @@ BEV_POOL_FORWARD = {
                                       "partial": wp.array[a]})
     for t, a in DATA_ACCUMULATOR_TYPES
 }
-BEV_POOL_FORWARD_STAGED = {
-    t: wp.overload(bev_pool_forward_staged, {"depth": wp.array[t], "feats": wp.array[VEC4_TYPES[t]],
-                                             "out": wp.array[VEC4_TYPES[t]]})
-    for t in STAGED_TYPES
+SUM_SLOT_ROWS = {t: wp.overload(sum_slot_rows, {"out": wp.array[t]}) for t in SEGMENT_TYPES}
+BEV_POOL_SEGMENTS = {
+    t: wp.overload(bev_pool_segments, {"depth": wp.array[t], "feats": wp.array[t], "out": wp.array[VEC4_TYPES[t]]})
+    for t in SEGMENT_TYPES
 }
 TRANSPOSE_PLANES = {
     t: wp.overload(transpose_planes, {"src": wp.array[t], "dst": wp.array[t]})

@@ -152,30 +152,116 @@ def test_bev_pool_z_layout_and_channels_last(device, c):
     torch.testing.assert_close(camera.bev_pool(depth, feats[:, :, ::2], plan), want[:, every_other])
 
 
+def sum_segments(depth, feats, plan):
+    """The BEV (cell-major rows [cells, C], float64) of a plan's segments summed with torch: each segment's rows of
+    its line, then each cell of several segments its slots in order, zeros for the empty cells."""
+    b, n, d, fh, fw = plan.depth_shape
+    seg = plan.segments
+    cols = torch.repeat_interleave(torch.arange(b * n * fw), torch.diff(seg.column_ends.long(), prepend=torch.zeros(1)).long())
+    bin_, first, end, dest = seg.segments.long().unbind(1)
+    dep = depth.double().reshape(b * n, d, fh, fw)
+    fea = feats.double().reshape(b * n, -1, fh, fw)
+    sums = torch.zeros(cols.shape[0], feats.shape[2], dtype=torch.float64)
+    for v in range(fh):
+        on = (first <= v) & (v < end)
+        cam, u = cols[on] // fw, cols[on] % fw
+        sums[on] += dep[cam, bin_[on], v, u].unsqueeze(1) * fea[cam, :, v, u]
+    cells = math.prod(plan.bev_shape)
+    out = torch.full((cells, feats.shape[2]), math.nan, dtype=torch.float64)
+    out[dest[dest >= 0]] = sums[dest >= 0]
+    slots = torch.full((seg.slots, feats.shape[2]), math.nan, dtype=torch.float64)
+    slots[-1 - dest[dest < 0]] = sums[dest < 0]
+    for first_slot, count, cell in zip(*(t.tolist() for t in (seg.finish_slot, seg.finish_slots, seg.finish_cell))):
+        out[cell] = slots[first_slot:first_slot + count].sum(0)
+    out[seg.empty_cells.long()] = 0.0
+    return out
+
+
+@pytest.mark.parametrize("exact", [False, True])
+@pytest.mark.parametrize("b, n, feature_size", [(1, 2, (8, 22)), (2, 3, (8, 22)), (2, 2, (40, 6))])
+def test_plan_segments_sum_to_the_pool(b, n, feature_size, exact):
+    """The plan's segments (the CUDA forward's work list) cover every kept point once: rows [first, end) of one
+    line in one cell, every cell of several segments summed from consecutive
+    slots, every other cell empty; summed with torch they give the reference pool (here, so CPU-only CI checks the
+    plan the GPU runs)."""
+    size = dict(SMALL, feature_size=feature_size)
+    geometry = camera.frustum_geometry_reference(*random_rig(b, n), **size)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS, exact_bevfusion=exact)
+    seg = plan.segments
+    _, _, d, fh, fw = plan.depth_shape
+    bin_, first, end, dest = seg.segments.long().unbind(1)
+    assert ((0 <= bin_) & (bin_ < d) & (0 <= first) & (first < end) & (end <= fh)).all()
+    assert seg.column_ends.shape == (b * n * fw,) and int(seg.column_ends[-1]) == seg.segments.shape[0]
+    assert int((end - first).sum()) == plan.ranks_depth.shape[0]  # each kept point in one segment
+    assert seg.slots == int(seg.finish_slots.sum()) == int((dest < 0).sum()) > 0 and (dest >= 0).any()
+    assert torch.equal(seg.finish_slot, torch.cumsum(seg.finish_slots, 0, dtype=torch.int32) - seg.finish_slots)
+    assert torch.equal(torch.sort(-1 - dest[dest < 0]).values, torch.arange(seg.slots))
+    assert (seg.finish_slots > 1).all() and torch.equal(torch.sort(seg.finish_cell).values, seg.finish_cell)
+    used = torch.cat([dest[dest >= 0], seg.finish_cell.long()])
+    assert torch.equal(torch.sort(used).values, plan.interval_cells.long())  # every non-empty cell once
+    assert seg.empty_cells.shape[0] + plan.interval_cells.shape[0] == math.prod(plan.bev_shape)
+    depth, feats = pool_inputs(geometry, c=5)
+    want = camera.bev_pool_reference(depth, feats, geometry, **BOUNDS, exact_bevfusion=exact)
+    got = sum_segments(depth, feats, plan).view(b, 40, 40, 5).permute(0, 3, 1, 2)
+    torch.testing.assert_close(got, want)
+
+
 @requires_cuda
-@pytest.mark.parametrize("dtype, chunk, c", [
-    (torch.float32, 2, 80), (torch.float32, camera.DEFAULT_CHUNK, 80), (torch.float32, 1000, 80),
-    (torch.float16, camera.DEFAULT_CHUNK, 80), (torch.bfloat16, 2, 80), (torch.float32, camera.DEFAULT_CHUNK, 12),
-    (torch.float32, camera.DEFAULT_CHUNK, 132),
+@pytest.mark.parametrize("dtype, c, layout", [
+    (torch.float32, 80, "channels-first"), (torch.float32, 80, "channels-last"), (torch.float32, 4, "channels-first"),
+    (torch.float32, 12, "every other"), (torch.float32, 132, "channels-first"), (torch.float32, 256, "channels-last"),
+    (torch.float16, 80, "channels-first"), (torch.bfloat16, 24, "channels-last"), (torch.float32, 8, "batch-major"),
 ])
-def test_bev_pool_staged_forward_on_cuda(dtype, chunk, c, monkeypatch):
-    """On CUDA, cell-major rows of whole 4-vectors in chunks of at most 64 points take the staged forward
-    (kernels/frustum.py): chunks of 2 points (slots) and of 64; 3, 20 and 33 4-vectors a row (a chunk's threads
-    within one warp, across two). Against the float64 reference, and bit for bit against bev_pool_forward (the same
-    sums in the same order). Chunks of up to 162 points take bev_pool_forward."""
+def test_bev_pool_segment_forward_on_cuda(dtype, c, layout, monkeypatch):
+    """On CUDA, cell-major rows of whole 4-vectors take the segment forward (kernels/frustum.py bev_pool_segments):
+    4 to 256 channels (passes of 80), feats in any strides read in place (channels-first, channels-last, every other
+    channel, cameras before samples). Against the float64 reference, run to run bit for bit, and close to the chunk
+    loop (other sums in another order); float32 outputs within 1e-5."""
     dev = torch.device("cuda")
     geometry = camera.frustum_geometry_reference(*random_rig(2, 3), **SMALL).to(dev)
-    plan = camera.bev_pool_plan(geometry, **BOUNDS, chunk=chunk)
-    assert int(plan.pool.chunk_length.max()) == min(chunk, 162) and plan.pool.chunk == chunk
-    depth, feats = (t.to(dtype) for t in pool_inputs(geometry, c=c, device=dev))
-    assert camera._staged(depth, c, 1, plan.pool.chunk) == (chunk <= 64)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    depth, feats = (t.to(dtype) for t in pool_inputs(geometry, c=2 * c if layout == "every other" else c, device=dev))
+    feats = {"channels-first": feats, "channels-last": feats.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3),
+             "every other": feats[:, :, ::2], "batch-major": feats.transpose(0, 1).contiguous().transpose(0, 1)}[layout]
+    assert camera._segmented(depth, feats, 1)
     got = camera.bev_pool(depth, feats, plan)
+    assert torch.equal(got, camera.bev_pool(depth, feats, plan))
     want = camera.bev_pool_reference(depth.double(), feats.double(), geometry, **BOUNDS)
     tol = {torch.float32: dict(rtol=1e-5, atol=1e-5), torch.float16: dict(rtol=2e-3, atol=1e-3),
            torch.bfloat16: dict(rtol=1e-2, atol=1e-2)}
     torch.testing.assert_close(got.double(), want, **tol[dtype])
-    monkeypatch.setattr(camera, "_staged", lambda *args: False)
-    assert torch.equal(got, camera.bev_pool(depth, feats, plan))
+    monkeypatch.setattr(camera, "_segmented", lambda *args: False)
+    torch.testing.assert_close(got, camera.bev_pool(depth, feats, plan), **tol[dtype])
+
+
+@requires_cuda
+def test_bev_pool_segment_forward_keeps_a_non_finite_feature_to_its_cells():
+    """The segment forward sums only a segment's own rows (the warp's other rows are masked, not multiplied by 0):
+    a NaN feature pixel reaches exactly the cells its points reach, as in the reference; the rest is unchanged."""
+    dev = torch.device("cuda")
+    geometry = camera.frustum_geometry_reference(*random_rig(1, 2), **SMALL).to(dev)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    depth, feats = pool_inputs(geometry, c=8, dtype=torch.float32, device=dev)
+    bad = feats.clone()
+    bad[0, 1, :, 4, 10] = math.nan
+    got = camera.bev_pool(depth, bad, plan)
+    want = camera.bev_pool_reference(depth.double(), bad.double(), geometry, **BOUNDS)
+    assert 0 < int(want.isnan().any(1).sum()) == int(got.isnan().any(1).sum())
+    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5, equal_nan=True)
+
+
+@requires_cuda
+def test_bev_pool_takes_the_chunk_loop_where_segments_do_not_fit():
+    """More than SEGMENT_ROWS feature rows, channels that are not whole 4-vectors, or a column's features beyond
+    the shared tile: the chunk loop, still against the reference."""
+    dev = torch.device("cuda")
+    for feature_size, c in (((40, 6), 8), ((8, 22), 6), ((32, 4), 260)):
+        geometry = camera.frustum_geometry_reference(*random_rig(1, 2), **dict(SMALL, feature_size=feature_size)).to(dev)
+        plan = camera.bev_pool_plan(geometry, **BOUNDS)
+        depth, feats = pool_inputs(geometry, c=c, dtype=torch.float32, device=dev)
+        assert not camera._segmented(depth, feats, 1)
+        want = camera.bev_pool_reference(depth.double(), feats.double(), geometry, **BOUNDS)
+        torch.testing.assert_close(camera.bev_pool(depth, feats, plan).double(), want, rtol=1e-5, atol=1e-5)
 
 
 @requires_cuda
@@ -335,9 +421,12 @@ def test_plan_moves_between_devices(device):
     geometry = camera.frustum_geometry_reference(*random_rig(1, 1), **SMALL)
     plan = camera.bev_pool_plan(geometry, **BOUNDS)
     moved = plan.to(device)
-    tensors = lambda p: [*p[:10], *p.pool[:6]]  # noqa: E731
+    tensors = lambda p: [*p[:10], *p.pool[:6], *p.segments[:6]]  # noqa: E731
     assert moved.device.type == device.type and all(torch.equal(a.cpu(), b) for a, b in zip(tensors(moved), tensors(plan)))
-    assert moved.pool.slots == plan.pool.slots
+    assert moved.pool.slots == plan.pool.slots and moved.segments.slots == plan.segments.slots
+    # built on the device, the same plan
+    built = camera.bev_pool_plan(geometry.to(device), **BOUNDS)
+    assert all(torch.equal(a.cpu(), b) for a, b in zip(tensors(built), tensors(plan)))
     assert moved.bev_shape == plan.bev_shape == (1, 1, 40, 40)
 
 
@@ -432,12 +521,16 @@ def test_opcheck(device):
     feats_cl = camera._channels_last(feats.detach()).requires_grad_(True)
     assert plan.pool.complete  # every cell has a chunk: no zero fill
     for complete in (True, False):
-        for out_inner in (40 * 40, 1):  # C planes; cell-major rows (on CUDA the staged forward)
+        for out_inner in (40 * 40, 1):  # C planes; cell-major rows
             torch.library.opcheck(
                 torch.ops.attbev.bev_pool,
                 (depth, feats_cl, *plan[:2], *plan.pool[:6], plan.pool.slots, complete, plan.pool.chunk,
                  *plan.pixel_groups, list(plan.bev_shape), out_inner),
             )
+    torch.library.opcheck(  # the segment forward's op (CUDA; it runs on the CPU too, for this check only)
+        torch.ops.attbev.bev_pool_segments,
+        (depth, feats, *plan.segments[:6], plan.segments.slots, *plan.pixel_groups, list(plan.bev_shape)),
+    ) if device.type == "cuda" else None
     out = camera.bev_pool(depth, feats, plan)
     torch.library.opcheck(
         torch.ops.attbev.bev_pool_backward,

@@ -59,23 +59,24 @@ def test_bev_pool_forward_registers_allow_six_blocks(forward_overloads):
         assert registers[forward_overloads[vec].name] <= 40, (vec, registers)
 
 
-def test_staged_forward_stages_once_and_sums_eight_points_a_step():
-    """The staged forward (a native snippet in kernels/frustum.py) has one barrier and at most 34 registers (its
-    version with staging rounds took 42-46 and ran 10 us slower than the loop on the H100); its loop reads 8 staged
-    (row, depth) pairs from shared memory and loads the 8 points' feature vectors with one vector load each (16 bytes
-    for float32, 8 for the half types), nothing else from global memory; a cell's sum goes out by one streaming
-    (evict-first) vector store."""
-    want = {"wp::vec_t<4, wp::float32>": "ld.global.nc.v4.s32", "wp::vec_t<4, wp::float16>": "ld.global.nc.v2.s32",
-            "wp::vec_t<4, wp::bfloat16>": "ld.global.nc.v2.s32"}
-    stores = {"wp::vec_t<4, wp::float32>": "st.global.cs.v4.s32", "wp::vec_t<4, wp::float16>": "st.global.cs.v2.s32",
-              "wp::vec_t<4, wp::bfloat16>": "st.global.cs.v2.s32"}
-    overloads = {o.array_types[2]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_forward_staged")}
-    assert set(overloads) == set(want), sorted(overloads)
-    registers = kernel_registers("attbev_warp.kernels.frustum", "bev_pool_forward_staged")
-    for vec, load in want.items():
+def test_segment_forward_fits_four_blocks_and_loads_its_tiles_from_shared_memory():
+    """The segment forward (a native snippet in kernels/frustum.py) takes at most 128 registers a thread (its launch
+    bounds: 4 blocks of 128 threads an SM; 139 uncapped), one barrier, and in its row loops reads the depth values
+    and feature vectors from shared memory (16-byte loads) with no global load; a cell's row goes out by streaming
+    (evict-first) vector stores, a slot's by plain ones."""
+    stores = {"wp::float32": "st.global.cs.v4.s32", "wp::float16": "st.global.cs.v2.s32",
+              "wp::bfloat16": "st.global.cs.v2.s32"}  # by the data type (the overload's first array type)
+    overloads = {o.array_types[0]: o for o in kernel_ptx("attbev_warp.kernels.frustum", "bev_pool_segments")}
+    assert set(overloads) == set(stores), sorted(overloads)
+    registers = kernel_registers("attbev_warp.kernels.frustum", "bev_pool_segments")
+    for vec, store in stores.items():
         o = overloads[vec]
-        assert 0 < registers[o.name] <= 34, (vec, registers)
-        assert sum(i.startswith("bar.") for ins in o.blocks.values() for i in ins) == 1, vec  # no vote (bar.red)
-        loop = [ins for ins in o.blocks.values() if global_ops(ins, "ld.global") == Counter({load: 8})]
-        assert loop and sum(i.startswith("ld.shared.v2") for i in loop[0]) == 8, vec
-        assert sum(global_ops(ins, "st.global.cs")[stores[vec]] for ins in o.blocks.values()) == 1, vec
+        assert 0 < registers[o.name] <= 128, (vec, registers)
+        block_barriers = [i for ins in o.blocks.values() for i in ins if i.startswith("bar") and ".warp." not in i]
+        assert len(block_barriers) == 1, (vec, block_barriers)  # __syncwarp is bar.warp.sync
+        # the row loops (a whole pass and the partial one): per row one 4-segment and five 4-channel loads
+        rows = [ins for ins in o.blocks.values() if any(i.startswith("ld.shared.v4.f32") for i in ins)]
+        assert sum(i.startswith("ld.shared.v4.f32") for ins in rows for i in ins) == 12, vec
+        assert all(not global_ops(ins, "ld.global") for ins in rows), vec
+        assert sum(global_ops(ins, "st.global.cs")[store] for ins in o.blocks.values()) >= 1, vec
+        assert sum(global_ops(ins, "st.global")["st.global.v4.f32"] for ins in o.blocks.values()) >= 1, vec

@@ -10,7 +10,8 @@ with nvcc (so not shipped, not a dependency) and launched through ctypes on torc
   each chunk's point indices and depth values together into shared memory (a chunk's threads share the loads),
   then sum reading them there. ``warp`` variants give each chunk a warp, whose lanes load 32 points' indices and
   depth values with one coalesced load each and pass them on by shuffles (no shared memory, no barrier). Timed alone
-  against the Warp forward kernel alone. ``transpose_rows<PIX>``: channels-first feats to channels-last, a block
+  against the op's CUDA forward kernel alone (since 2026-12-21 the segment forward, bev_pool_segments, not the
+  chunk loop these variants are of). ``transpose_rows<PIX>``: channels-first feats to channels-last, a block
   per PIX pixels and all channels, timed against the op's Warp transpose and torch's copy.
 
 Each is checked against ``camera.bev_pool`` (float32, channels-last feats, the real rig) before it is timed; times are
@@ -360,8 +361,8 @@ def main() -> None:
 
     rows = [
         ("bev_pool (Warp), all kernels", kernel_us(lambda: camera.bev_pool(depth, feats_cl, plan))),
-        ("bev_pool_forward (Warp) alone",
-         kernel_us(lambda: camera.bev_pool(depth, feats_cl, plan), lambda name: "bev_pool_forward" in name)),
+        ("bev_pool_segments (Warp, the op's CUDA forward) alone",
+         kernel_us(lambda: camera.bev_pool(depth, feats_cl, plan), lambda name: "bev_pool_segments" in name)),
         *((f"chunk_pool {variant_name(i)} (CUDA C) alone",
            kernel_us(lambda i=i: chunks(i), lambda name: "_pool" in name)) for i in range(len(VARIANTS))),
         ("v2_peer (CUDA C) + its zero fill", kernel_us(v2)),

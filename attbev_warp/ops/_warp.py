@@ -138,6 +138,12 @@ def flat(t: torch.Tensor) -> torch.Tensor:
     return t.as_strided((t.numel(),), (1,))
 
 
+def span(t: torch.Tensor) -> torch.Tensor:
+    """A 1-D view of t's storage from its first element to its last (strides >= 0, any order): what a kernel that
+    takes t's strides indexes."""
+    return t.as_strided((1 + sum((n - 1) * st for n, st in zip(t.shape, t.stride())) if t.numel() else 0,), (1,))
+
+
 def vec4_rows(t: torch.Tensor, width: int) -> torch.Tensor:
     """Dense t holding rows of ``width`` values in memory order (channels-last feats, cell-major gradients, a map's
     pixel rows) as [rows * ceil(width / 4), 4]: in place when width % 4 == 0 and the vectors are aligned, else a copy

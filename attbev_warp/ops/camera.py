@@ -245,6 +245,70 @@ def schedule(starts: Tensor, lengths: Tensor, dests: Tensor, chunk: int, destina
 DEFAULT_CHUNK = 64  # points per thread: the H100 sweep in bench/RESULTS.md (8..1024) found 64 as fast as unchunked
 
 
+class Segments(NamedTuple):
+    """The kept frustum points as segments, what the CUDA forward sums a feature column at a time (kernels/frustum.py
+    bev_pool_segments): a segment is a run of consecutive rows of one frustum line (camera, depth bin, column u) whose
+    points reach one cell. With one z cell every row of a column at one depth bin lands near one spot, so a line is
+    one to a few segments (the real rig: 121,193 segments of 13.2 points on average, for 1,602,672 points).
+
+    * column_ends int32 [B*N*fW]: column ``(b * N + n) * fW + u``'s segments end here (inclusive scan); a column's
+      segments come by row span (first + end row: a warp of the forward takes 32 with few rows between them).
+    * segments int32 [S, 4]: (depth bin, first row, end row, destination): rows [first, end) of the line; the
+      destination is the cell (its only segment) or ``-1 - slot`` (a float32 row that the finish sums).
+    * finish_slot / finish_slots / finish_cell int32 [M]: per cell of several segments, its first slot, its number of
+      slots (consecutive, in segment order) and the cell.
+    * empty_cells int32 [E]: the cells no point reaches, ascending (the forward writes them zeros).
+    * slots: the number of slots (int, known without a sync).
+    """
+
+    column_ends: Tensor
+    segments: Tensor
+    finish_slot: Tensor
+    finish_slots: Tensor
+    finish_cell: Tensor
+    empty_cells: Tensor
+    slots: int
+
+    def to(self, device) -> "Segments":
+        return Segments(*(t.to(device) for t in self[:6]), self.slots)
+
+
+def column_segments(cell: Tensor, depth_shape: Sequence[int], cells: int, empty_cells: Tensor) -> Segments:
+    """The :class:`Segments` of frustum points whose cells (flat, ``-1``: dropped) are ``cell`` (int32, frustum
+    order [B, N, D, fH, fW]) of ``cells``; ``empty_cells``: the cells no point reaches, ascending.
+
+    Five Warp kernels, three Warp scans and two Warp radix sorts (a column's segments by row span; then by cell,
+    stable: a cell's slots in segment order) on cell's device; two host syncs read the numbers of segments and of
+    slots and their cells.
+    """
+    b, n, d, fh, fw = depth_shape
+    i32 = dict(dtype=torch.int32, device=cell.device)
+    lines = b * n * fw * d
+    counts, line_end = torch.empty(lines, **i32), torch.empty(lines, **i32)
+    _warp.launch(K.line_runs, lines, [cell, d, fh, fw], [counts], cell)
+    _warp.scan(counts, line_end, inclusive=True)
+    total = int(line_end[-1]) if lines else 0  # host sync: the number of segments
+    line_segments, segments = torch.empty((total, 4), **i32), torch.empty((total, 4), **i32)
+    keys, ids = torch.empty(2 * total, **i32), torch.empty(2 * total, **i32)  # 2 * total: the sorts' scratch half
+    _warp.launch(K.lay_line_runs, lines, [cell, line_end, d, fh, fw], [_warp.arg(line_segments, 1), keys, ids], cell)
+    _warp.radix_sort_pairs(keys, ids, total, max((b * n * fw * 2 * fh - 1).bit_length(), 1))  # by column, row span
+    cell_keys, cell_ids = torch.empty(2 * total, **i32), torch.empty(2 * total, **i32)
+    _warp.launch(K.order_segments, total, [_warp.arg(line_segments, 1), ids], [_warp.arg(segments, 1), cell_keys,
+                                                                                 cell_ids], cell)
+    keys, ids = cell_keys, cell_ids
+    _warp.radix_sort_pairs(keys, ids, total, max((cells - 1).bit_length(), 1))  # by cell
+    shared, firsts, slot_end, first_end = (torch.empty(total, **i32) for _ in range(4))
+    _warp.launch(K.cell_segment_flags, total, [keys, total], [shared, firsts], cell)
+    _warp.scan(shared, slot_end, inclusive=True)
+    _warp.scan(firsts, first_end, inclusive=True)
+    slots, several = (int(v) for v in torch.stack([slot_end[-1], first_end[-1]]).tolist()) if total else (0, 0)
+    finish = [torch.empty(several, **i32) for _ in range(3)]
+    _warp.launch(K.lay_segment_slots, total, [keys, ids, shared, slot_end, firsts, first_end, total],
+                 [_warp.arg(segments, 1), *finish], cell)
+    column_ends = line_end.view(b * n * fw, d)[:, -1].contiguous() if d else torch.zeros(b * n * fw, **i32)
+    return Segments(column_ends, segments, *finish, empty_cells, slots)
+
+
 class BEVPoolPlan(NamedTuple):
     """Which frustum points reach which BEV cell, for a fixed calibration (tensors only; see :func:`bev_pool_plan`).
 
@@ -258,6 +322,7 @@ class BEVPoolPlan(NamedTuple):
       order within a pixel), what the backward walks; pixel_starts / pixel_lengths int32
       [B*N*fH*fW]: each pixel's run there (length 0: no point of the pixel reaches the grid).
     * pool: :class:`Schedule` of the cell intervals (the forward's threads), in :func:`ray_order`.
+    * segments: :class:`Segments` of the kept points (the CUDA forward's, where it applies: see :func:`bev_pool`).
     * depth_shape (B, N, D, fH, fW) and bev_shape (B, Z, X, Y): plain int tuples (known without a sync).
     """
 
@@ -272,11 +337,13 @@ class BEVPoolPlan(NamedTuple):
     pixel_starts: Tensor
     pixel_lengths: Tensor
     pool: Schedule
+    segments: Segments
     depth_shape: tuple[int, int, int, int, int]
     bev_shape: tuple[int, int, int, int]
 
     def to(self, device) -> "BEVPoolPlan":
-        return BEVPoolPlan(*(t.to(device) for t in self[:10]), self.pool.to(device), self.depth_shape, self.bev_shape)
+        return BEVPoolPlan(*(t.to(device) for t in self[:10]), self.pool.to(device), self.segments.to(device),
+                           self.depth_shape, self.bev_shape)
 
     @property
     def device(self) -> torch.device:
@@ -285,8 +352,9 @@ class BEVPoolPlan(NamedTuple):
     def storage_key(self) -> tuple:
         """Address and size of each of the plan's tensors, with the schedule's slot count and completeness: what a
         CUDA graph of bev_pool over this plan depends on (it reads the tensors by address)."""
-        tensors = (*self[:10], *self.pool[:6])
-        return (*((t.data_ptr(), t.numel()) for t in tensors), self.pool.slots, self.pool.complete, self.pool.chunk)
+        tensors = (*self[:10], *self.pool[:6], *self.segments[:6])
+        return (*((t.data_ptr(), t.numel()) for t in tensors), self.pool.slots, self.pool.complete, self.pool.chunk,
+                self.segments.slots)
 
     @property
     def pixel_groups(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -321,13 +389,16 @@ def bev_pool_plan(
     if geometry.shape[-1] != 3:
         raise ValueError(f"geometry must be [B, N, D, fH, fW, 3], got {tuple(geometry.shape)}")
     lo, size, counts = _bev_grid(xbound, ybound, zbound)
-    tensors = _mode.call(_bev_pool_plan_op, geometry.float().contiguous(), lo, size, counts, exact_bevfusion)
+    *tensors, cell = _mode.call(_bev_pool_plan_op, geometry.float().contiguous(), lo, size, counts, exact_bevfusion)
     starts, lengths, cells = tensors[3:6]
     b = geometry.shape[0]
     depth_shape = tuple(geometry.shape[:5])
-    pool = schedule(starts, lengths, cells, chunk, b * counts[0] * counts[1] * counts[2],
-                    ray_order(tensors[0], starts, depth_shape))
-    return BEVPoolPlan(*tensors, pool, depth_shape, (b, counts[2], counts[0], counts[1]))
+    grid = b * counts[0] * counts[1] * counts[2]
+    pool = schedule(starts, lengths, cells, chunk, grid, ray_order(tensors[0], starts, depth_shape))
+    # the schedule's last chunks are the empty cells' (ascending)
+    empty_cells = pool.chunk_dest[pool.chunk_dest.shape[0] - (grid - cells.shape[0]):]
+    segments = column_segments(cell, depth_shape, grid, empty_cells)
+    return BEVPoolPlan(*tensors, pool, segments, depth_shape, (b, counts[2], counts[0], counts[1]))
 
 
 def ray_order(ranks_depth: Tensor, starts: Tensor, depth_shape: Sequence[int]) -> Tensor:
@@ -378,8 +449,9 @@ def pixel_groups(ranks_depth: Tensor, ranks_feat: Tensor, ranks_bev: Tensor, pix
 @_mode.custom_op("attbev::bev_pool_plan")
 def _bev_pool_plan_op(
     geometry: Tensor, lo: List[float], size: List[float], counts: List[int], exact_bevfusion: bool
-) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The ten tensors of :class:`BEVPoolPlan`, in its order."""
+) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The ten tensors of :class:`BEVPoolPlan`, in its order, and each frustum point's cell (int32 [B*N*D*fH*fW],
+    -1: dropped; what :func:`column_segments` reads)."""
     b, n, d, fh, fw, _ = geometry.shape
     dev, total, pixels = geometry.device, geometry[..., 0].numel(), fh * fw
     gx, gy, gz = counts
@@ -412,7 +484,7 @@ def _bev_pool_plan_op(
     _warp.launch(K.group_by_pixel, total, [kept_by_pixel, kept_rank, cell, d, pixels],
                  [pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths], geometry)
     return (ranks_depth, ranks_feat, ranks_bev, interval_starts, interval_lengths, interval_cells,
-            pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths)
+            pixel_ranks_depth, pixel_ranks_bev, pixel_starts, pixel_lengths, cell)
 
 
 @_bev_pool_plan_op.register_fake
@@ -421,7 +493,7 @@ def _(geometry, lo, size, counts, exact_bevfusion):
     k, i = ctx.new_dynamic_size(), ctx.new_dynamic_size()
     pixels = geometry.shape[0] * geometry.shape[1] * geometry.shape[3] * geometry.shape[4]
     e = lambda m: geometry.new_empty((m,), dtype=torch.int32)  # noqa: E731
-    return e(k), e(k), e(k), e(i), e(i), e(i), e(k), e(k), e(pixels), e(pixels)
+    return e(k), e(k), e(k), e(i), e(i), e(i), e(k), e(k), e(pixels), e(pixels), e(geometry[..., 0].numel())
 
 
 # --- bev_pool -----------------------------------------------------------------------------
@@ -463,8 +535,11 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
 
     Args:
         depth: [B, N, D, fH, fW] depth distribution per pixel (BEVFusion: softmax over D).
-        feats: [B, N, C, fH, fW] context features. The kernels read them channels-last: a
-            tensor with that storage is read in place, any other is transposed first (one copy).
+        feats: [B, N, C, fH, fW] context features. On CUDA with one z cell, C % 4 == 0, fH <= 32 and
+            fH * C <= 6144 (BEVFusion's 32 x 80) the forward sums the plan's segments and reads feats in
+            place in any strides (the backward transposes them channels-last); otherwise the kernels read
+            them channels-last: a tensor with that storage is read in place, any other is transposed first
+            (one copy).
         plan: :func:`bev_pool_plan` of the rig, on the same device.
 
     Returns:
@@ -492,17 +567,22 @@ def bev_pool(depth: Tensor, feats: Tensor, plan: BEVPoolPlan) -> Tensor:
     # One z cell (BEVFusion): pool cell-major, the threads of a cell writing one coalesced row, and hand the
     # buffer out as the [B, C, X, Y] tensor it is in channels_last memory format (no transposing copy).
     out = _pool(depth, feats, plan.ranks_depth, plan.ranks_feat, plan.pool, plan.pixel_groups, list(plan.bev_shape),
-                gx * gy if gz > 1 else 1)
+                gx * gy if gz > 1 else 1, plan.segments)
     return out if gz > 1 else out.view(b, gx, gy, feats.shape[2]).permute(0, 3, 1, 2)
 
 
 def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, pool: Schedule,
-          pixel_groups: Sequence[Tensor], bev_shape: List[int], out_inner: int) -> Tensor:
-    """The bev_pool op in depth/feats' promoted dtype (half types read as they are, summed in float32); checks done by
-    the callers."""
+          pixel_groups: Sequence[Tensor], bev_shape: List[int], out_inner: int, segments: Segments | None = None) -> Tensor:
+    """The bev_pool op in depth/feats' promoted dtype (half types read as they are, summed in float32): over the
+    segments where :func:`_segmented` says so, else over the schedule; checks done by the callers."""
     dtype = torch.promote_types(depth.dtype, feats.dtype)
-    # The op takes each tensor as its own argument: lists of tensors cost autograd a pytree walk per call.
+    # The ops take each tensor as its own argument: lists of tensors cost autograd a pytree walk per call.
     # The kernels index their 1-D arrays as contiguous (kernels/common.py load_item): no-ops for plans' tensors.
+    if segments is not None and _segmented(depth, feats, out_inner):
+        return _mode.call(
+            _bev_pool_segments_op, depth.to(dtype).contiguous(), feats.to(dtype), *(t.contiguous() for t in segments[:6]),
+            segments.slots, *(t.contiguous() for t in pixel_groups), bev_shape,
+        )
     return _mode.call(
         _bev_pool_op,
         depth.to(dtype).contiguous(), _channels_last(feats.to(dtype)), ranks_depth.contiguous(),
@@ -516,12 +596,15 @@ def _bev_out_shape(feats: Tensor, bev_shape: List[int]) -> tuple[int, int, int, 
     return b, gz * feats.shape[2], gx, gy
 
 
-def _staged(depth: Tensor, c: int, out_inner: int, chunk: int) -> bool:
-    """Whether the forward takes kernels/frustum.py's bev_pool_forward_staged rather than bev_pool_forward: CUDA,
-    half types or float32, cell-major rows of whole 4-vectors, blocks of at most 1,024 threads, chunks of at most
-    STAGED_POINTS points (the plan's default chunk; longer ones would need staging rounds, measured slower)."""
-    return (depth.device.type == "cuda" and _warp.wp_dtype(depth.dtype) in K.BEV_POOL_FORWARD_STAGED
-            and c % 4 == 0 and out_inner == 1 and K.STAGED_CHUNKS * c // 4 <= 1024 and chunk <= K.STAGED_POINTS)
+def _segmented(depth: Tensor, feats: Tensor, out_inner: int) -> bool:
+    """Whether the forward sums the plan's segments (kernels/frustum.py bev_pool_segments) rather than its schedule's
+    chunks: CUDA, depth and feats of one dtype, half or float32 (summed in float32), cell-major rows of whole
+    4-vectors (one z cell), at most SEGMENT_ROWS feature rows whose features fit the SEGMENT_TILE floats of shared
+    memory."""
+    c, fh = feats.shape[2], feats.shape[3]
+    dtype = torch.promote_types(depth.dtype, feats.dtype)
+    return (depth.device.type == "cuda" and _warp.wp_dtype(dtype) in K.BEV_POOL_SEGMENTS and c % 4 == 0
+            and out_inner == 1 and fh <= K.SEGMENT_ROWS and fh * c <= K.SEGMENT_TILE)
 
 
 @_mode.custom_op("attbev::bev_pool")
@@ -541,18 +624,9 @@ def _bev_pool_op(
     rows = _warp.vec4_rows(feats, c)  # held until the launch is queued (a descriptor does not keep its tensor alive)
     wt = _warp.wp_dtype(depth.dtype)
     chunks, c4 = chunk_start.shape[0], -(-c // 4)
-    schedule_args = [ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest]
-    if _staged(depth, c, out_inner, pool_chunk):
-        per_block = K.STAGED_CHUNKS * c4
-        _warp.launch(
-            K.BEV_POOL_FORWARD_STAGED[wt], -(-chunks // K.STAGED_CHUNKS) * per_block,
-            [_warp.flat(depth), _warp.arg(rows, 1), *schedule_args, chunks, c4],
-            [_warp.arg(out.view(-1, 4), 1), _warp.arg(partial.view(-1, 4), 1)], depth, block_dim=per_block,
-        )
-    else:
-        _warp.launch(K.BEV_POOL_FORWARD[wt], (chunks, c4),
-                     [_warp.flat(depth), _warp.arg(rows, 1), *schedule_args, c, out_inner], [out.view(-1), partial.view(-1)],
-                     depth)
+    _warp.launch(K.BEV_POOL_FORWARD[wt], (chunks, c4),
+                 [_warp.flat(depth), _warp.arg(rows, 1), ranks_depth, ranks_feat, chunk_start, chunk_length, chunk_dest,
+                  c, out_inner], [out.view(-1), partial.view(-1)], depth)
     _warp.launch(K.SUM_CHUNK_PARTIALS[wt], (run_slot.shape[0], c),
                  [partial.view(-1), run_slot, run_slots, run_dest, c, out_inner], [out.view(-1)], depth)
     return out
@@ -562,6 +636,37 @@ def _bev_pool_op(
 def _(depth, feats, *args):
     *_, bev_shape, _out_inner = args
     return depth.new_empty(_bev_out_shape(feats, bev_shape))
+
+
+@_mode.custom_op("attbev::bev_pool_segments")
+def _bev_pool_segments_op(
+    depth: Tensor, feats: Tensor, column_ends: Tensor, segments: Tensor, finish_slot: Tensor, finish_slots: Tensor,
+    finish_cell: Tensor, empty_cells: Tensor, slots: int, pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor,
+    pixel_starts: Tensor, pixel_lengths: Tensor, bev_shape: List[int],
+) -> Tensor:
+    """bev_pool over the plan's segments (see :func:`_segmented`): feats in any strides, read in place; the
+    :class:`Segments` fields; out: cell-major [B, 1, X, Y, C] rows in a [B, C, X, Y] buffer. pixel_*: the plan's
+    pixel groups, the backward's."""
+    b, n, c, fh, fw = feats.shape
+    out = depth.new_empty(_bev_out_shape(feats, bev_shape))  # every cell is written: its row, a sum or zeros
+    partial = depth.new_empty((slots, c), dtype=torch.float32)
+    columns, c4 = b * n * fw, c // 4
+    wt = _warp.wp_dtype(depth.dtype)
+    cams = feats.flatten(0, 1)  # [B*N, C, fH, fW]: a view unless B and N have strides no one stride can step
+    _warp.launch(
+        K.BEV_POOL_SEGMENTS[wt], columns * K.SEGMENT_WARPS * 32,
+        [_warp.flat(depth), _warp.span(cams), wp.vec4i(cams.stride()), depth.shape[2], fh, fw, columns, c4,
+         column_ends, _warp.arg(segments, 1), empty_cells, empty_cells.shape[0]],
+        [_warp.arg(out.view(-1, 4), 1), _warp.arg(partial.view(-1, 4), 1)], depth, block_dim=K.SEGMENT_WARPS * 32,
+    )
+    _warp.launch(K.SUM_SLOT_ROWS[wt], (finish_slot.shape[0], c4),
+                 [_warp.arg(partial.view(-1, 4), 1), finish_slot, finish_slots, finish_cell, c4], [out.view(-1)], depth)
+    return out
+
+
+@_bev_pool_segments_op.register_fake
+def _(depth, feats, *args):
+    return depth.new_empty(_bev_out_shape(feats, args[-1]))
 
 
 @_mode.custom_op("attbev::bev_pool_backward")
@@ -613,15 +718,24 @@ def _bev_pool_setup(ctx, inputs, output):
     ctx.out_inner, ctx.plan_inputs = inputs[-1], len(inputs) - 2
 
 
+def _bev_pool_segments_setup(ctx, inputs, output):
+    """As :func:`_bev_pool_setup` for _bev_pool_segments_op's inputs (they end: pixel groups, bev_shape); its output
+    is cell-major."""
+    ctx.save_for_backward(inputs[0], inputs[1], *inputs[-5:-1])
+    ctx.out_inner, ctx.plan_inputs = 1, len(inputs) - 2
+
+
 def _bev_pool_backward(ctx, grad_out):
     depth, feats, *pixel_groups = ctx.saved_tensors
     acc = _checks.accumulator_dtype(depth.dtype)  # the backward kernels run in float32 for half types
-    grad_depth, grad_feats = _mode.call(_bev_pool_backward_op, grad_out.to(acc), depth.to(acc), feats.to(acc),
-                                        *pixel_groups, ctx.out_inner)
+    # the backward reads feats channels-last (the segment forward read them in whatever strides they came)
+    grad_depth, grad_feats = _mode.call(_bev_pool_backward_op, grad_out.to(acc), depth.to(acc),
+                                        _channels_last(feats.to(acc)), *pixel_groups, ctx.out_inner)
     return (grad_depth.to(depth.dtype), grad_feats.to(feats.dtype)) + (None,) * ctx.plan_inputs  # none for the plan
 
 
 _mode.register_autograd(_bev_pool_op, _bev_pool_backward, _bev_pool_setup)
+_mode.register_autograd(_bev_pool_segments_op, _bev_pool_backward, _bev_pool_segments_setup)
 
 
 def bev_pool_reference(

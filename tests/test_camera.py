@@ -524,7 +524,7 @@ def test_opcheck(device):
         for out_inner in (40 * 40, 1):  # C planes; cell-major rows
             torch.library.opcheck(
                 torch.ops.attbev.bev_pool,
-                (depth, feats_cl, *plan[:2], *plan.pool[:6], plan.pool.slots, complete, plan.pool.chunk,
+                (depth, feats_cl, *plan[:2], *plan.pool[:6], plan.pool.slots, complete,
                  *plan.pixel_groups, list(plan.bev_shape), out_inner),
             )
     torch.library.opcheck(  # the segment forward's op (CUDA; it runs on the CPU too, for this check only)

@@ -586,7 +586,7 @@ def _pool(depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor,
     return _mode.call(
         _bev_pool_op,
         depth.to(dtype).contiguous(), _channels_last(feats.to(dtype)), ranks_depth.contiguous(),
-        ranks_feat.contiguous(), *(t.contiguous() for t in pool[:6]), pool.slots, pool.complete, pool.chunk,
+        ranks_feat.contiguous(), *(t.contiguous() for t in pool[:6]), pool.slots, pool.complete,
         *(t.contiguous() for t in pixel_groups), bev_shape, out_inner,
     )
 
@@ -598,7 +598,7 @@ def _bev_out_shape(feats: Tensor, bev_shape: List[int]) -> tuple[int, int, int, 
 
 def _segmented(depth: Tensor, feats: Tensor, out_inner: int) -> bool:
     """Whether the forward sums the plan's segments (kernels/frustum.py bev_pool_segments) rather than its schedule's
-    chunks: CUDA, depth and feats of one dtype, half or float32 (summed in float32), cell-major rows of whole
+    chunks: CUDA, depth and feats promoting to a half type or float32 (summed in float32), cell-major rows of whole
     4-vectors (one z cell), at most SEGMENT_ROWS feature rows whose features fit the SEGMENT_TILE floats of shared
     memory."""
     c, fh = feats.shape[2], feats.shape[3]
@@ -611,7 +611,7 @@ def _segmented(depth: Tensor, feats: Tensor, out_inner: int) -> bool:
 def _bev_pool_op(
     depth: Tensor, feats: Tensor, ranks_depth: Tensor, ranks_feat: Tensor, chunk_start: Tensor, chunk_length: Tensor,
     chunk_dest: Tensor, run_slot: Tensor, run_slots: Tensor, run_dest: Tensor, pool_slots: int, pool_complete: bool,
-    pool_chunk: int, pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, pixel_starts: Tensor, pixel_lengths: Tensor,
+    pixel_ranks_depth: Tensor, pixel_ranks_bev: Tensor, pixel_starts: Tensor, pixel_lengths: Tensor,
     bev_shape: List[int], out_inner: int,
 ) -> Tensor:
     """feats: channels-last storage; chunk_* / run_* / pool_*: the Schedule's fields. out: [B, Z*C, X, Y] buffer;

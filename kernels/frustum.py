@@ -587,9 +587,9 @@ def bev_pool_forward(
 # Each lane then sums 4 segments x 20 channels (80 accumulators) over the warp's rows: per row one 4-segment load and
 # 5 4-channel loads from shared memory feed 80 FMAs (the loop kernels spend a global load of 4 channels on 4). The
 # FMAs of a segment's own rows only: a non-finite feature reaches only the cells of its pixel. A segment of a cell
-# no other segment reaches is its cell's row, else a float32 slot that sum_chunk_partials adds up in segment order
+# no other segment reaches is its cell's row, else a float32 slot that sum_slot_rows adds up in segment order
 # (deterministic); each block also zero-fills a share of the empty cells. C > 80 sums in passes of 80 channels.
-# On the real rig (121,193 segments of 1,602,672 points) on an H200 this kernel took 44.8-49.9 us and the slots'
+# On the real rig (121,193 segments of 1,602,672 points) on an H200 this kernel took 42.7-49.9 us and the slots'
 # sum 7.6-9.0, the op's forward 58.8 us with channels-first feats where the staged chunk loop it replaced took
 # 77.4 (bench/RESULTS.md, 2026-12-21, thirty-first session). CUDA only (shared memory, barriers, shuffles): a block
 # of SEGMENT_WARPS warps per column, the launch a whole number of blocks.

@@ -289,21 +289,21 @@ def column_segments(cell: Tensor, depth_shape: Sequence[int], cells: int, empty_
     _warp.scan(counts, line_end, inclusive=True)
     total = int(line_end[-1]) if lines else 0  # host sync: the number of segments
     line_segments, segments = torch.empty((total, 4), **i32), torch.empty((total, 4), **i32)
-    keys, ids = torch.empty(2 * total, **i32), torch.empty(2 * total, **i32)  # 2 * total: the sorts' scratch half
-    _warp.launch(K.lay_line_runs, lines, [cell, line_end, d, fh, fw], [_warp.arg(line_segments, 1), keys, ids], cell)
-    _warp.radix_sort_pairs(keys, ids, total, max((b * n * fw * 2 * fh - 1).bit_length(), 1))  # by column, row span
-    cell_keys, cell_ids = torch.empty(2 * total, **i32), torch.empty(2 * total, **i32)
-    _warp.launch(K.order_segments, total, [_warp.arg(line_segments, 1), ids], [_warp.arg(segments, 1), cell_keys,
-                                                                                 cell_ids], cell)
-    keys, ids = cell_keys, cell_ids
-    _warp.radix_sort_pairs(keys, ids, total, max((cells - 1).bit_length(), 1))  # by cell
+    # the sorts' pairs, 2 * total each: the upper half is the radix sort's scratch
+    order_keys, order_ids, cell_keys, cell_ids = (torch.empty(2 * total, **i32) for _ in range(4))
+    _warp.launch(K.lay_line_runs, lines, [cell, line_end, d, fh, fw], [_warp.arg(line_segments, 1), order_keys,
+                                                                       order_ids], cell)
+    _warp.radix_sort_pairs(order_keys, order_ids, total, max((b * n * fw * 2 * fh - 1).bit_length(), 1))
+    _warp.launch(K.order_segments, total, [_warp.arg(line_segments, 1), order_ids],
+                 [_warp.arg(segments, 1), cell_keys, cell_ids], cell)
+    _warp.radix_sort_pairs(cell_keys, cell_ids, total, max((cells - 1).bit_length(), 1))
     shared, firsts, slot_end, first_end = (torch.empty(total, **i32) for _ in range(4))
-    _warp.launch(K.cell_segment_flags, total, [keys, total], [shared, firsts], cell)
+    _warp.launch(K.cell_segment_flags, total, [cell_keys, total], [shared, firsts], cell)
     _warp.scan(shared, slot_end, inclusive=True)
     _warp.scan(firsts, first_end, inclusive=True)
     slots, several = (int(v) for v in torch.stack([slot_end[-1], first_end[-1]]).tolist()) if total else (0, 0)
     finish = [torch.empty(several, **i32) for _ in range(3)]
-    _warp.launch(K.lay_segment_slots, total, [keys, ids, shared, slot_end, firsts, first_end, total],
+    _warp.launch(K.lay_segment_slots, total, [cell_keys, cell_ids, shared, slot_end, firsts, first_end, total],
                  [_warp.arg(segments, 1), *finish], cell)
     column_ends = line_end.view(b * n * fw, d)[:, -1].contiguous() if d else torch.zeros(b * n * fw, **i32)
     return Segments(column_ends, segments, *finish, empty_cells, slots)

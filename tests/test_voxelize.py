@@ -1,8 +1,9 @@
 import math
 
+import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from attbev_warp import ops
@@ -143,9 +144,11 @@ def test_bad_input(kwargs, exc, match):
     extent=st.tuples(*[st.floats(0.5, 30)] * 3),
     seed=st.integers(0, 2**16),
 )
+@example(n=0, batch_size=1, size=(1.0, 2.9999999999999996, 1.0), lo=(0.0, 0.0, 0.0), extent=(1.0, 1.5, 1.0), seed=0)
 def test_property_matches_reference(n, batch_size, size, lo, extent, seed):
     pcr = [*lo, *(l + e for l, e in zip(lo, extent))]
-    if any(round(e / s) < 1 for e, s in zip(extent, size)):
+    # the op's cell counts, in float32 as mmcv's (float64 may round 0.5000000001 up where float32 has 0.5, even: 0)
+    if np.any(np.round((np.float32(pcr[3:]) - np.float32(pcr[:3])) / np.float32(size)) < 1):
         return  # a voxel larger than the range is rejected, tested above
     pts = random_cloud(n, channels=3, extent=25.0, seed=seed)
     b = torch.randint(0, batch_size, (n,), generator=torch.Generator().manual_seed(seed))

@@ -156,9 +156,23 @@ def vec4_rows(t: torch.Tensor, width: int) -> torch.Tensor:
     return rows if aligned(rows, min(rows.shape[1] * rows.element_size(), 16)) else rows.clone()
 
 
-def array(t: torch.Tensor, dtype=None) -> wp.array:
-    """``t`` as a full ``wp.array`` (needed by ``wp.utils`` routines)."""
-    return wp.from_torch(t, dtype=dtype, requires_grad=False)
+_arrays: dict = {}  # (pointer, length, dtype, device) -> wp.array view: a pure function of the key, as _descriptors
+
+
+def array(t: torch.Tensor) -> wp.array:
+    """1-D contiguous ``t`` as a ``wp.array`` view, what the ``wp.utils`` scans and sorts take. Like :func:`arg`, it
+    does not keep ``t`` alive (the caller holds ``t`` for the call) and is shared per (pointer, length, dtype,
+    device): a dict lookup (2-core CPU: ~0.8 us) where ``wp.from_torch`` took ~10.7 us, for each of the ~20 arrays of a
+    plan build (see camera.bev_pool_plan)."""
+    if t.dim() != 1 or not t.is_contiguous():
+        raise ValueError(f"a wp.utils array must be 1-D and contiguous, got shape {tuple(t.shape)}, strides {t.stride()}")
+    key = (t.data_ptr(), t.shape[0], t.dtype, t.device)
+    a = _arrays.get(key)
+    if a is None:
+        if len(_arrays) >= _MAX_DESCRIPTORS:
+            _arrays.clear()
+        a = _arrays[key] = wp.array(ptr=t.data_ptr(), dtype=wp_dtype(t.dtype), shape=t.shape[0], device=device(t))
+    return a
 
 
 _recorded = threading.local()  # per thread: a recorded launch is mutated on every call

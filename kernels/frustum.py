@@ -440,11 +440,10 @@ def cell_segment_flags(
     sorted_cells: wp.array[wp.int32],
     count: int,
     # outputs
-    shared: wp.array[wp.int32],
-    firsts: wp.array[wp.int32],
+    flags: wp.array2d[wp.int32],
 ):
-    """In the segments sorted by cell: whether a segment's cell has others (it then sums into a slot), and whether
-    it is the first of such a cell."""
+    """In the segments sorted by cell: whether a segment's cell has others (row 0; it then sums into a slot), and
+    whether it is the first of such a cell (row 1)."""
     r = wp.tid()
     c = sorted_cells[r]
     first = r == 0 or sorted_cells[r - 1] != c
@@ -455,18 +454,16 @@ def cell_segment_flags(
     f = 0
     if first and s == 1:
         f = 1
-    shared[r] = s
-    firsts[r] = f
+    flags[0, r] = s
+    flags[1, r] = f
 
 
 @wp.kernel
 def lay_segment_slots(
     sorted_cells: wp.array[wp.int32],
     sorted_ids: wp.array[wp.int32],
-    shared: wp.array[wp.int32],
-    slot_end: wp.array[wp.int32],
-    firsts: wp.array[wp.int32],
-    first_end: wp.array[wp.int32],
+    flags: wp.array2d[wp.int32],
+    ends: wp.array2d[wp.int32],
     count: int,
     # outputs
     segments: wp.array[wp.vec4i],
@@ -475,19 +472,19 @@ def lay_segment_slots(
     finish_cell: wp.array[wp.int32],
 ):
     """Each segment's destination: its cell, or -1 - slot where its cell has several (slots numbered in cell order,
-    a cell's in segment order; slot_end / first_end: inclusive scans of cell_segment_flags' flags); the first of
-    such a cell writes the cell's (first slot, slots, cell)."""
+    a cell's in segment order; ends: the inclusive scan of cell_segment_flags' two rows as one, see row_scan); the
+    first of such a cell writes the cell's (first slot, slots, cell)."""
     r = wp.tid()
     c = sorted_cells[r]
     dest = c
-    if shared[r] == 1:
-        slot = slot_end[r] - 1
+    if flags[0, r] == 1:
+        slot = row_scan(ends, 0, r) - 1
         dest = -1 - slot
-        if firsts[r] == 1:
+        if flags[1, r] == 1:
             n = int(1)
             while r + n < count and sorted_cells[r + n] == c:
                 n += 1
-            e = first_end[r] - 1
+            e = row_scan(ends, 1, r) - 1
             finish_slot[e] = slot
             finish_slots[e] = n
             finish_cell[e] = c

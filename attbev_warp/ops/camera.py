@@ -277,7 +277,7 @@ def column_segments(cell: Tensor, depth_shape: Sequence[int], cells: int, empty_
     """The :class:`Segments` of frustum points whose cells (flat, ``-1``: dropped) are ``cell`` (int32, frustum
     order [B, N, D, fH, fW]) of ``cells``; ``empty_cells``: the cells no point reaches, ascending.
 
-    Five Warp kernels, three Warp scans and two Warp radix sorts (a column's segments by row span; then by cell,
+    Five Warp kernels, two Warp scans and two Warp radix sorts (a column's segments by row span; then by cell,
     stable: a cell's slots in segment order) on cell's device; two host syncs read the numbers of segments and of
     slots and their cells.
     """
@@ -297,13 +297,13 @@ def column_segments(cell: Tensor, depth_shape: Sequence[int], cells: int, empty_
     _warp.launch(K.order_segments, total, [_warp.arg(line_segments, 1), order_ids],
                  [_warp.arg(segments, 1), cell_keys, cell_ids], cell)
     _warp.radix_sort_pairs(cell_keys, cell_ids, total, max((cells - 1).bit_length(), 1))
-    shared, firsts, slot_end, first_end = (torch.empty(total, **i32) for _ in range(4))
-    _warp.launch(K.cell_segment_flags, total, [cell_keys, total], [shared, firsts], cell)
-    _warp.scan(shared, slot_end, inclusive=True)
-    _warp.scan(firsts, first_end, inclusive=True)
-    slots, several = (int(v) for v in torch.stack([slot_end[-1], first_end[-1]]).tolist()) if total else (0, 0)
+    flags, ends = torch.empty((2, total), **i32), torch.empty((2, total), **i32)
+    _warp.launch(K.cell_segment_flags, total, [cell_keys, total], [flags], cell)
+    _warp.scan(flags.view(-1), ends.view(-1), inclusive=True)  # the two rows as one (kernels/frustum.py row_scan)
+    slots, several = ends[:, -1].tolist() if total else (0, 0)
+    several -= slots
     finish = [torch.empty(several, **i32) for _ in range(3)]
-    _warp.launch(K.lay_segment_slots, total, [cell_keys, cell_ids, shared, slot_end, firsts, first_end, total],
+    _warp.launch(K.lay_segment_slots, total, [cell_keys, cell_ids, flags, ends, total],
                  [_warp.arg(segments, 1), *finish], cell)
     column_ends = line_end.view(b * n * fw, d)[:, -1].contiguous() if d else torch.zeros(b * n * fw, **i32)
     return Segments(column_ends, segments, *finish, empty_cells, slots)

@@ -149,6 +149,26 @@ def test_descriptor_matches_from_torch():
         assert list(ours.strides)[: t.dim()] == list(theirs.strides)[: t.dim()]
 
 
+def test_utils_array_is_a_shared_view_of_the_tensor():
+    """The wp.array that the scans and sorts take: a view of the tensor's memory (what from_torch gives), one per
+    (pointer, length, dtype, device); 2-D or strided tensors are refused, not read as something else."""
+    import warp as wp
+
+    from attbev_warp.ops import _warp
+
+    t = torch.arange(10, dtype=torch.int32)
+    a = _warp.array(t)
+    theirs = wp.from_torch(t, requires_grad=False)
+    assert (a.ptr, a.shape, a.dtype, a.device) == (theirs.ptr, theirs.shape, theirs.dtype, theirs.device)
+    assert _warp.array(t) is a and _warp.array(t[:5]) is not a
+    out = torch.empty_like(t)
+    _warp.scan(t, out, inclusive=True)
+    assert out.tolist() == torch.cumsum(t, 0).tolist()
+    for bad in (t.view(2, 5), t[::2]):
+        with pytest.raises(ValueError, match="1-D and contiguous"):
+            _warp.array(bad)
+
+
 def test_cli_infer_on_the_bundled_frame(tmp_path, capsys):
     from PIL import Image
 

@@ -162,10 +162,11 @@ _arrays: dict = {}  # (pointer, length, dtype, device) -> wp.array view: a pure 
 def array(t: torch.Tensor) -> wp.array:
     """1-D contiguous ``t`` as a ``wp.array`` view, what the ``wp.utils`` scans and sorts take. Like :func:`arg`, it
     does not keep ``t`` alive (the caller holds ``t`` for the call) and is shared per (pointer, length, dtype,
-    device): a dict lookup (2-core CPU: ~0.8 us) where ``wp.from_torch`` took ~10.7 us, for each of the ~20 arrays of a
-    plan build (see camera.bev_pool_plan)."""
+    device): a dict lookup (2-core CPU: ~0.8 us) where ``wp.from_torch`` took ~10.7 us, for each of the ~20 arrays
+    of a plan build (see camera.bev_pool_plan)."""
     if t.dim() != 1 or not t.is_contiguous():
-        raise ValueError(f"a wp.utils array must be 1-D and contiguous, got shape {tuple(t.shape)}, strides {t.stride()}")
+        raise ValueError(f"a wp.utils array must be 1-D and contiguous, got shape {tuple(t.shape)}, "
+                         f"strides {t.stride()}")
     key = (t.data_ptr(), t.shape[0], t.dtype, t.device)
     a = _arrays.get(key)
     if a is None:

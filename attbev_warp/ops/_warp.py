@@ -101,13 +101,18 @@ def arg(t: torch.Tensor, inner: int = 0) -> array_t:
     CPU: ~1 us against 4.2 us to build one, 6.8 with a vector element), and :func:`launch`
     skips re-setting an argument that is the same descriptor as last time.
     """
-    key = (t.data_ptr(), t.shape, t.stride(), t.dtype, inner)
-    d = _descriptors.get(key)
-    if d is None:
-        if len(_descriptors) >= _MAX_DESCRIPTORS:
-            _descriptors.clear()
-        d = _descriptors[key] = _describe(t, inner)
-    return d
+    return _memo(_descriptors, (t.data_ptr(), t.shape, t.stride(), t.dtype, inner), _describe, t, inner)
+
+
+def _memo(table: dict, key, build, *args):
+    """table[key], built as build(*args) on a miss; the table (at most _MAX_DESCRIPTORS entries) is emptied when
+    full."""
+    value = table.get(key)
+    if value is None:
+        if len(table) >= _MAX_DESCRIPTORS:
+            table.clear()
+        value = table[key] = build(*args)
+    return value
 
 
 def _describe(t: torch.Tensor, inner: int) -> array_t:
@@ -167,13 +172,11 @@ def array(t: torch.Tensor) -> wp.array:
     if t.dim() != 1 or not t.is_contiguous():
         raise ValueError(f"a wp.utils array must be 1-D and contiguous, got shape {tuple(t.shape)}, "
                          f"strides {t.stride()}")
-    key = (t.data_ptr(), t.shape[0], t.dtype, t.device)
-    a = _arrays.get(key)
-    if a is None:
-        if len(_arrays) >= _MAX_DESCRIPTORS:
-            _arrays.clear()
-        a = _arrays[key] = wp.array(ptr=t.data_ptr(), dtype=wp_dtype(t.dtype), shape=t.shape[0], device=device(t))
-    return a
+    return _memo(_arrays, (t.data_ptr(), t.shape[0], t.dtype, t.device), _view, t)
+
+
+def _view(t: torch.Tensor) -> wp.array:
+    return wp.array(ptr=t.data_ptr(), dtype=wp_dtype(t.dtype), shape=t.shape[0], device=device(t))
 
 
 _recorded = threading.local()  # per thread: a recorded launch is mutated on every call

@@ -76,6 +76,25 @@ def test_runs_on_torch_current_stream():
 
 
 @requires_cuda
+def test_plan_scans_and_sorts_run_on_torch_current_stream():
+    """The plan's Warp scans and radix sorts (wp.utils, which take no stream) follow torch's current stream too."""
+    from attbev_warp.testing import real_rig
+
+    rig = real_rig("cuda")
+    geometry = ops.frustum_geometry(rig["cam2lidar"], rig["camera_intrinsics"], rig["img_aug"], rig["lidar_aug"])
+    want = ops.bev_pool_plan(geometry)
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        torch.cuda._sleep(5_000_000)
+        moved = geometry * 1.0  # produced on the side stream behind the sleep, consumed at once by the plan
+        plan = ops.bev_pool_plan(moved)
+    side.synchronize()
+    assert all(torch.equal(a, b) for a, b in zip(plan[:10], want[:10]))
+    assert all(torch.equal(a, b) for a, b in zip(plan.segments[:6], want.segments[:6]))
+
+
+@requires_cuda
 def test_unordered_voxels_are_a_valid_partition_under_contention():
     """Many points per voxel hammer the CAS path: still one voxel per key, every point counted."""
     pts = random_cloud(500000, seed=1, extent=4.0, device="cuda")

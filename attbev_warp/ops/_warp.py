@@ -47,14 +47,24 @@ def device(t: torch.Tensor):
 
 
 @functools.lru_cache(maxsize=16)
-def _warp_stream(torch_stream: torch.cuda.Stream) -> wp.Stream:
-    # Wrapping a stream costs tens of microseconds; the wrapper also keeps the torch stream alive.
-    return wp.stream_from_torch(torch_stream)
+def _warp_stream(index: int, handle: int) -> wp.Stream:
+    # Wrapping a stream costs tens of microseconds. The handle is torch's: torch never destroys the streams of its
+    # pools, and an op only launches on the current stream, which is alive while it is current.
+    return wp.Stream(_device(torch.device("cuda", index)), cuda_stream=handle)
+
+
+def _current_handle(index: int) -> int:
+    """torch's current CUDA stream on device ``index``, as its raw handle: ~0.3 us where torch.cuda.current_stream
+    builds a Stream object (H200: 24 such calls a plan build, ~17 us each under cProfile)."""
+    return torch._C._cuda_getCurrentRawStream(index)
 
 
 def _torch_stream(t: torch.Tensor) -> wp.Stream | None:
     """Warp's wrapper of torch's current stream on ``t``'s device (None on CPU)."""
-    return _warp_stream(torch.cuda.current_stream(t.device)) if t.is_cuda else None
+    if not t.is_cuda:
+        return None
+    index = t.get_device()
+    return _warp_stream(index, _current_handle(index))
 
 
 def _stream_scope(t: torch.Tensor):
@@ -63,10 +73,11 @@ def _stream_scope(t: torch.Tensor):
     """
     if not t.is_cuda:
         return contextlib.nullcontext()
-    current = torch.cuda.current_stream(t.device)
-    if device(t).stream.cuda_stream == current.cuda_stream:
+    index = t.get_device()
+    handle = _current_handle(index)
+    if device(t).stream.cuda_stream == handle:
         return contextlib.nullcontext()
-    return wp.ScopedStream(_warp_stream(current), sync_enter=False)
+    return wp.ScopedStream(_warp_stream(index, handle), sync_enter=False)
 
 
 _WP_DTYPES = {

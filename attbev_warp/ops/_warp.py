@@ -49,13 +49,13 @@ def device(t: torch.Tensor):
 @functools.lru_cache(maxsize=16)
 def _warp_stream(index: int, handle: int) -> wp.Stream:
     # Wrapping a stream costs tens of microseconds. The handle is torch's: torch never destroys the streams of its
-    # pools, and an op only launches on the current stream, which is alive while it is current.
+    # pools (an ExternalStream is its owner's to keep alive), and an op only launches on the current stream.
     return wp.Stream(_device(torch.device("cuda", index)), cuda_stream=handle)
 
 
 def _current_handle(index: int) -> int:
-    """torch's current CUDA stream on device ``index``, as its raw handle: ~0.3 us where torch.cuda.current_stream
-    builds a Stream object (H200: 24 such calls a plan build, ~17 us each under cProfile)."""
+    """torch's current CUDA stream on device ``index``, as its raw handle, without the Stream object that
+    torch.cuda.current_stream builds (24 calls a plan build, ~17 us each under cProfile on an H200)."""
     return torch._C._cuda_getCurrentRawStream(index)
 
 

@@ -71,13 +71,10 @@ def _stream_scope(t: torch.Tensor):
     """Context that makes torch's current stream of ``t``'s device Warp's current stream, for the wp.utils
     routines (which take no stream); a no-op on CPU and where Warp already uses that stream.
     """
-    if not t.is_cuda:
+    stream = _torch_stream(t)
+    if stream is None or device(t).stream.cuda_stream == stream.cuda_stream:
         return contextlib.nullcontext()
-    index = t.get_device()
-    handle = _current_handle(index)
-    if device(t).stream.cuda_stream == handle:
-        return contextlib.nullcontext()
-    return wp.ScopedStream(_warp_stream(index, handle), sync_enter=False)
+    return wp.ScopedStream(stream, sync_enter=False)
 
 
 _WP_DTYPES = {

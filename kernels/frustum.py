@@ -586,10 +586,13 @@ def bev_pool_forward(
 # FMAs of a segment's own rows only: a non-finite feature reaches only the cells of its pixel. A segment of a cell
 # no other segment reaches is its cell's row, else a float32 slot that sum_slot_rows adds up in segment order
 # (deterministic); each block also zero-fills a share of the empty cells. C > 80 sums in passes of 80 channels.
+# The blocks take the columns in an order that gives the 4 blocks an SM holds neighbouring columns (see the
+# snippet): on the H100 the kernel's L1 hit rate was 24 % with it (ncu; 13-17 % in builds without it) and the
+# forward 2.8 us shorter.
 # On the real rig (121,193 segments of 1,602,672 points) on an H200 this kernel took 42.7-49.9 us and the slots'
 # sum 7.6-9.0, the op's forward 58.8 us with channels-first feats where the staged chunk loop it replaced took
 # 77.4 (bench/RESULTS.md, 2026-12-21, thirty-first session). CUDA only (shared memory, barriers, shuffles): a block
-# of SEGMENT_WARPS warps per column, the launch a whole number of blocks.
+# of SEGMENT_WARPS warps per column, the launch a whole number of blocks, 4 * ceil(columns / 4).
 SEGMENT_WARPS = 4
 SEGMENT_BLOCKS_PER_SM = 4  # the registers a thread may take: 65,536 / (4 * 128) = 128 (139 uncapped, NVRTC sm_90)
 SEGMENT_ROWS = 32  # feature rows (fH) at most
@@ -610,7 +613,13 @@ _SEGMENT_FORWARD = """
     auto fma4 = [](float4& acc, float a, const float4& f) {
         acc.x = fmaf(a, f.x, acc.x); acc.y = fmaf(a, f.y, acc.y); acc.z = fmaf(a, f.z, acc.z); acc.w = fmaf(a, f.w, acc.w);
     };
-    const int col = tid / (WARPS * 32), lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+    // Block b sums column (b % quads) * 4 + b / quads. The first wave of a launch puts one block on each SM before
+    // it puts a second on any, so with quads = the SM count (the real rig: 528 columns, 132 SMs) the 4 blocks of an
+    // SM take 4 neighbouring columns, whose feature and depth values share 32-byte sectors: one block's loads are
+    // the others' L1 hits. With other counts the columns are the same, only fewer sectors are shared.
+    const int quads = (columns_total + 3) / 4, b = tid / (WARPS * 32), col = (b % quads) * 4 + b / quads;
+    if (col >= columns_total) return;  // the launch's 4 * quads blocks pass the columns by up to 3
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
     const int cam = col / columns, u = col - cam * columns, c = c4 * 4;
     const long long fbase = static_cast<long long>(cam) * feat_strides.c[0] + static_cast<long long>(u) * feat_strides.c[3];
 #pragma unroll 4
@@ -747,7 +756,8 @@ def bev_pool_segments(
     cam * feat_strides[0] + c * feat_strides[1] + v * feat_strides[2] + u * feat_strides[3]) of dtype T, into out
     (cell-major rows of c4 4-vectors of T) and partial (slot rows of c4 float32 4-vectors): a block of
     SEGMENT_WARPS * 32 threads per column of columns_total (column ends: the inclusive ends of each column's
-    segments), which also zero-fills its share of the empties empty_cells."""
+    segments), which also zero-fills its share of the empties empty_cells. Launched as 4 * q blocks, q =
+    ceil(columns_total / 4): block b takes column (b % q) * 4 + b // q (none where that passes the last)."""
     segment_sums(wp.tid(), depth, feats, feat_strides, depth_bins, rows, columns, columns_total, c4, column_ends,
                  segments, empty_cells, empties, out, partial)
 

@@ -235,6 +235,23 @@ def test_bev_pool_segment_forward_on_cuda(dtype, c, layout, monkeypatch):
 
 
 @requires_cuda
+@pytest.mark.parametrize("b, n, fw", [(1, 3, 21), (2, 1, 23), (1, 1, 1), (1, 2, 3)])
+def test_bev_pool_segment_forward_any_number_of_columns(b, n, fw):
+    """The segment forward's blocks take columns 4 to an SM (block k: column (k % q) * 4 + k // q, q = ceil(columns
+    / 4)), its launch a multiple of 4 blocks: column counts that are not (63, 46, 1, 6) still sum every column once
+    and zero every empty cell, against the float64 reference."""
+    dev = torch.device("cuda")
+    geometry = camera.frustum_geometry_reference(*random_rig(b, n), **dict(SMALL, feature_size=(8, fw))).to(dev)
+    plan = camera.bev_pool_plan(geometry, **BOUNDS)
+    depth, feats = pool_inputs(geometry, c=8, dtype=torch.float32, device=dev)
+    assert camera._segmented(depth, feats, 1)
+    got = camera.bev_pool(depth, feats, plan)
+    want = camera.bev_pool_reference(depth.double(), feats.double(), geometry, **BOUNDS)
+    assert int((want != 0).any(1).sum()) > 0
+    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5)
+
+
+@requires_cuda
 def test_bev_pool_segment_forward_keeps_a_non_finite_feature_to_its_cells():
     """The segment forward sums only a segment's own rows (the warp's other rows are masked, not multiplied by 0):
     a NaN feature pixel reaches exactly the cells its points reach, as in the reference; the rest is unchanged."""

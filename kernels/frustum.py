@@ -613,10 +613,11 @@ _SEGMENT_FORWARD = """
     auto fma4 = [](float4& acc, float a, const float4& f) {
         acc.x = fmaf(a, f.x, acc.x); acc.y = fmaf(a, f.y, acc.y); acc.z = fmaf(a, f.z, acc.z); acc.w = fmaf(a, f.w, acc.w);
     };
-    // Block b sums column (b % quads) * 4 + b / quads. The first wave of a launch puts one block on each SM before
-    // it puts a second on any, so with quads = the SM count (the real rig: 528 columns, 132 SMs) the 4 blocks of an
-    // SM take 4 neighbouring columns, whose feature and depth values share 32-byte sectors: one block's loads are
-    // the others' L1 hits. With other counts the columns are the same, only fewer sectors are shared.
+    // Block b sums column (b % quads) * 4 + b / quads. The block scheduler spreads a launch's first blocks over the
+    // SMs before it doubles up, so with quads = the SM count (the real rig: 528 columns, 132 SMs) blocks b and
+    // b + quads mostly share an SM (64 % of the 528 on an H100, 4 an SM, by %smid) and an SM's blocks mostly take
+    // neighbouring columns, whose feature and depth values share 32-byte sectors: one block's loads are the others'
+    // L1 hits. Where the blocks land elsewhere the sums are the same, only fewer sectors are shared.
     const int quads = (columns_total + 3) / 4, b = tid / (WARPS * 32), col = (b % quads) * 4 + b / quads;
     if (col >= columns_total) return;  // the launch's 4 * quads blocks pass the columns by up to 3
     const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;

@@ -587,7 +587,7 @@ def bev_pool_forward(
 # no other segment reaches is its cell's row, else a float32 slot that sum_slot_rows adds up in segment order
 # (deterministic); each block also zero-fills a share of the empty cells. C > 80 sums in passes of 80 channels.
 # The blocks take the columns in an order that gives the 4 blocks an SM holds neighbouring columns (see the
-# snippet): on the H100 the kernel's L1 hit rate was 24 % with it (ncu; 13-17 % in builds without it) and the
+# snippet): on the H100 the kernel's L1 hit rate was 24 % with it (ncu; 12.5-16.8 % in builds without it) and the
 # forward 2.8 us shorter.
 # On the real rig (121,193 segments of 1,602,672 points) on an H200 this kernel took 42.7-49.9 us and the slots'
 # sum 7.6-9.0, the op's forward 58.8 us with channels-first feats where the staged chunk loop it replaced took

@@ -589,9 +589,9 @@ def bev_pool_forward(
 # The blocks take the columns in an order that gives the 4 blocks an SM holds neighbouring columns (see the
 # snippet): on the H100 the kernel's L1 hit rate was 24 % with it (ncu; 12.5-16.8 % in builds without it) and the
 # forward 2.8 us shorter.
-# On the real rig (121,193 segments of 1,602,672 points) on an H200 this kernel took 42.7-49.9 us and the slots'
-# sum 7.6-9.0, the op's forward 58.8 us with channels-first feats where the staged chunk loop it replaced took
-# 77.4 (bench/RESULTS.md, 2026-12-21, thirty-first session). CUDA only (shared memory, barriers, shuffles): a block
+# On the real rig (121,193 segments of 1,602,672 points) on the H100 this kernel takes 50.3 us and the slots' sum
+# 9.2, the op's forward 59.5 us with channels-first feats (bench/RESULTS.md, 2026-12-24, fortieth session); on an
+# H200 the staged chunk loop it replaced took 77.4 where the first segment forward took 58.8 (2026-12-21). CUDA only (shared memory, barriers, shuffles): a block
 # of SEGMENT_WARPS warps per column, the launch a whole number of blocks, 4 * ceil(columns / 4).
 SEGMENT_WARPS = 4
 SEGMENT_BLOCKS_PER_SM = 4  # the registers a thread may take: 65,536 / (4 * 128) = 128 (139 uncapped, NVRTC sm_90)

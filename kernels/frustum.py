@@ -591,12 +591,14 @@ def bev_pool_forward(
 # forward 2.8 us shorter.
 # On the real rig (121,193 segments of 1,602,672 points) on the H100 this kernel takes 50.3 us and the slots' sum
 # 9.2, the op's forward 59.5 us with channels-first feats (bench/RESULTS.md, 2026-12-24, fortieth session); on an
-# H200 the staged chunk loop it replaced took 77.4 where the first segment forward took 58.8 (2026-12-21). CUDA only (shared memory, barriers, shuffles): a block
-# of SEGMENT_WARPS warps per column, the launch a whole number of blocks, 4 * ceil(columns / 4).
+# H200 the staged chunk loop it replaced took 77.4 where the first segment forward took 58.8 (2026-12-21). CUDA only
+# (shared memory, barriers, shuffles): a block of SEGMENT_WARPS warps per column, the launch a whole number of groups
+# of SEGMENT_BLOCKS_PER_SM blocks (see the snippet).
 SEGMENT_WARPS = 4
 SEGMENT_BLOCKS_PER_SM = 4  # the registers a thread may take: 65,536 / (4 * 128) = 128 (139 uncapped, NVRTC sm_90)
 SEGMENT_ROWS = 32  # feature rows (fH) at most
 SEGMENT_TILE = 6144  # floats of a column's features (fH * C) at most: 24 KB of shared memory, 16 KB more for depth
+
 # the data types summed in float32 (the snippet's accumulators and slots)
 SEGMENT_TYPES = tuple(t for t, a in DATA_ACCUMULATOR_TYPES if a is wp.float32)
 
@@ -613,13 +615,15 @@ _SEGMENT_FORWARD = """
     auto fma4 = [](float4& acc, float a, const float4& f) {
         acc.x = fmaf(a, f.x, acc.x); acc.y = fmaf(a, f.y, acc.y); acc.z = fmaf(a, f.z, acc.z); acc.w = fmaf(a, f.w, acc.w);
     };
-    // Block b sums column (b % quads) * 4 + b / quads. The block scheduler spreads a launch's first blocks over the
-    // SMs before it doubles up, so with quads = the SM count (the real rig: 528 columns, 132 SMs) blocks b and
-    // b + quads mostly share an SM (64 % of the 528 on an H100, 4 an SM, by %smid) and an SM's blocks mostly take
+    // Block b sums column (b % groups) * PER_SM + b / groups. The block scheduler spreads a launch's first blocks over
+    // the SMs before it doubles up, so with groups = the SM count (the real rig: 528 columns, 132 SMs) blocks b and
+    // b + groups mostly share an SM (64 % of the 528 on an H100, 4 an SM, by %smid) and an SM's blocks mostly take
     // neighbouring columns, whose feature and depth values share 32-byte sectors: one block's loads are the others'
     // L1 hits. Where the blocks land elsewhere the sums are the same, only fewer sectors are shared.
-    const int quads = (columns_total + 3) / 4, b = tid / (WARPS * 32), col = (b % quads) * 4 + b / quads;
-    if (col >= columns_total) return;  // the launch's 4 * quads blocks pass the columns by up to 3
+    constexpr int PER_SM = @PER_SM@;
+    const int groups = (columns_total + PER_SM - 1) / PER_SM, b = tid / (WARPS * 32);
+    const int col = (b % groups) * PER_SM + b / groups;
+    if (col >= columns_total) return;  // the launch's PER_SM * groups blocks pass the columns by up to PER_SM - 1
     const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
     const int cam = col / columns, u = col - cam * columns, c = c4 * 4;
     const long long fbase = static_cast<long long>(cam) * feat_strides.c[0] + static_cast<long long>(u) * feat_strides.c[3];
@@ -710,7 +714,8 @@ _SEGMENT_FORWARD = """
         __syncwarp();  // the next segments' depth values overwrite these
     }
 #endif
-""".replace("@WARPS@", str(SEGMENT_WARPS)).replace("@ROWS@", str(SEGMENT_ROWS)).replace(
+""".replace("@WARPS@", str(SEGMENT_WARPS)).replace("@PER_SM@", str(SEGMENT_BLOCKS_PER_SM)).replace(
+    "@ROWS@", str(SEGMENT_ROWS)).replace(
     "@TILE@", str(SEGMENT_TILE)).replace("@VECTOR_ACCESS@", VECTOR_ACCESS)
 
 for _t in SEGMENT_TYPES:
@@ -757,8 +762,9 @@ def bev_pool_segments(
     cam * feat_strides[0] + c * feat_strides[1] + v * feat_strides[2] + u * feat_strides[3]) of dtype T, into out
     (cell-major rows of c4 4-vectors of T) and partial (slot rows of c4 float32 4-vectors): a block of
     SEGMENT_WARPS * 32 threads per column of columns_total (column ends: the inclusive ends of each column's
-    segments), which also zero-fills its share of the empties empty_cells. Launched as 4 * q blocks, q =
-    ceil(columns_total / 4): block b takes column (b % q) * 4 + b // q (none where that passes the last)."""
+    segments), which also zero-fills its share of the empties empty_cells. Launched as SEGMENT_BLOCKS_PER_SM * q
+    blocks, q = ceil(columns_total / SEGMENT_BLOCKS_PER_SM): block b takes column (b % q) * SEGMENT_BLOCKS_PER_SM +
+    b // q (none where that passes the last)."""
     segment_sums(wp.tid(), depth, feats, feat_strides, depth_bins, rows, columns, columns_total, c4, column_ends,
                  segments, empty_cells, empties, out, partial)
 

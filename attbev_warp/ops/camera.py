@@ -651,10 +651,11 @@ def _bev_pool_segments_op(
     out = depth.new_empty(_bev_out_shape(feats, bev_shape))  # every cell is written: its row, a sum or zeros
     partial = depth.new_empty((slots, c), dtype=torch.float32)
     columns, c4 = b * n * fw, c // 4
+    groups = -(-columns // K.SEGMENT_BLOCKS_PER_SM)  # the kernel gives a group's blocks neighbouring columns
     wt = _warp.wp_dtype(depth.dtype)
     cams = feats.flatten(0, 1)  # [B*N, C, fH, fW]: a view unless B and N have strides no one stride can step
     _warp.launch(
-        K.BEV_POOL_SEGMENTS[wt], -(-columns // 4) * 4 * K.SEGMENT_WARPS * 32,
+        K.BEV_POOL_SEGMENTS[wt], groups * K.SEGMENT_BLOCKS_PER_SM * K.SEGMENT_WARPS * 32,
         [_warp.flat(depth), _warp.span(cams), wp.vec4i(cams.stride()), depth.shape[2], fh, fw, columns, c4,
          column_ends, _warp.arg(segments, 1), empty_cells, empty_cells.shape[0]],
         [_warp.arg(out.view(-1, 4), 1), _warp.arg(partial.view(-1, 4), 1)], depth, block_dim=K.SEGMENT_WARPS * 32,
